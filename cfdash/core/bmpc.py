@@ -1,0 +1,263 @@
+"""Bayesian MPC as one sparse convex QP per step, solved by OSQP (set up once, updated in place).
+
+Decision vector v = [z_1..z_N (N nz), u_0..u_{N-1} (N), s_1..s_N (N nx)], with the affine model
+linearised along the previous plan:
+
+    min  sum_k (D_k z_k + e_k - r_k)^T Q (D_k z_k + e_k - r_k) + R u_k^2 + w1 1^T s_k + w2 |s_k|^2
+    s.t. z_{k+1} = A_k z_k + B_k u_k + c_k                (z_0 = belief mean)
+         |u_k| <= u_max                                   (hard)
+         -x_max + beta_k - s_k <= D_k z_k + e_k <= x_max - beta_k + s_k,   s_k >= 0
+
+The slack makes the state constraints soft with an exact L1 penalty (w1 far above any multiplier
+seen here), so the QP is feasible for every belief; |u| <= u_max stays hard. The sparsity pattern
+is fixed at setup: every A_k, B_k, D_k block is stored dense, and each step only writes new values
+(`update(Ax=...)`, `update(Px=...)` when the decoder changes, `update(q, l, u)`).
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+import numpy as np
+import osqp
+import scipy.sparse as sp
+
+INF = 1e30
+
+
+@dataclass(frozen=True)
+class MPCConfig:
+    horizon: int = 10
+    Q: tuple[float, float] = (8.0, 3.0)
+    R: float = 0.05
+    slack_l1: float = 1e3
+    slack_l2: float = 10.0
+    eps: float = 1e-4
+    max_iter: int = 4000
+
+    def __post_init__(self) -> None:
+        if self.horizon < 1:
+            raise ValueError(f"horizon must be >= 1, got {self.horizon}")
+        if self.R <= 0 or min(self.Q) < 0:
+            raise ValueError("R must be > 0 and Q >= 0")
+
+
+@dataclass
+class QPResult:
+    u: float
+    z_plan: np.ndarray   # (N, nz) predicted latent states z_1..z_N
+    u_plan: np.ndarray   # (N,)
+    status: str
+    ok: bool
+    iters: int
+    build_us: float
+    solve_us: float
+    fallback: bool
+
+
+class _Pattern:
+    """COO entries with stable slots, so values can be rewritten in CSC order."""
+
+    def __init__(self, shape: tuple[int, int]):
+        self.shape = shape
+        self.rows: list[int] = []
+        self.cols: list[int] = []
+
+    def add(self, r0: int, c0: int, nr: int, nc: int) -> np.ndarray:
+        """Reserve a dense nr x nc block; returns its slot ids (nr, nc)."""
+        ids = np.arange(len(self.rows), len(self.rows) + nr * nc).reshape(nr, nc)
+        for i in range(nr):
+            for j in range(nc):
+                self.rows.append(r0 + i)
+                self.cols.append(c0 + j)
+        return ids
+
+    def finish(self) -> tuple[sp.csc_matrix, np.ndarray]:
+        """CSC with placeholder data, and perm such that csc.data[k] holds slot perm[k]."""
+        n = len(self.rows)
+        M = sp.csc_matrix((np.arange(1, n + 1, dtype=float), (self.rows, self.cols)), shape=self.shape)
+        M.sort_indices()
+        perm = M.data.astype(int) - 1
+        assert len(perm) == n, "duplicate entries in the QP pattern"
+        return M, perm
+
+
+class BMPC:
+    """Sparse tracking MPC with soft, tightened state constraints."""
+
+    def __init__(self, cfg: MPCConfig, nz: int, nx: int, x_max: np.ndarray, u_max: float):
+        self.cfg, self.nz, self.nx = cfg, nz, nx
+        self.x_max, self.u_max = np.asarray(x_max, float), float(u_max)
+        N = cfg.horizon
+        self.N = N
+        self.iz = lambda k: k * nz                      # z_{k+1} offset, k = 0..N-1
+        self.iu = N * nz
+        self.is_ = N * nz + N
+        self.nv = N * nz + N + N * nx
+        self.Qx = np.diag(cfg.Q)
+        # --- constraint pattern
+        nrow = N * nz + N + 3 * N * nx
+        pa = _Pattern((nrow, self.nv))
+        self.slot_I, self.slot_A, self.slot_B = [], [], []
+        for k in range(N):
+            r = k * nz
+            self.slot_I.append(pa.add(r, self.iz(k), nz, nz))
+            self.slot_B.append(pa.add(r, self.iu + k, nz, 1))
+            if k > 0:
+                self.slot_A.append(pa.add(r, self.iz(k - 1), nz, nz))
+        r_u = N * nz
+        self.slot_u = [pa.add(r_u + k, self.iu + k, 1, 1) for k in range(N)]
+        r_hi = r_u + N
+        r_lo = r_hi + N * nx
+        r_s = r_lo + N * nx
+        self.slot_Dhi, self.slot_Dlo, self.slot_shi, self.slot_slo, self.slot_s = [], [], [], [], []
+        for k in range(N):
+            self.slot_Dhi.append(pa.add(r_hi + k * nx, self.iz(k), nx, nz))
+            self.slot_shi.append([pa.add(r_hi + k * nx + i, self.is_ + k * nx + i, 1, 1) for i in range(nx)])
+            self.slot_Dlo.append(pa.add(r_lo + k * nx, self.iz(k), nx, nz))
+            self.slot_slo.append([pa.add(r_lo + k * nx + i, self.is_ + k * nx + i, 1, 1) for i in range(nx)])
+            self.slot_s.append([pa.add(r_s + k * nx + i, self.is_ + k * nx + i, 1, 1) for i in range(nx)])
+        self.rows = (r_u, r_hi, r_lo, r_s, nrow)
+        Amat, self.permA = pa.finish()
+        self._pa = (np.array(pa.rows), np.array(pa.cols))
+        self.slotvalA = np.zeros(len(self.permA))
+        # constant entries
+        for k in range(N):
+            self.slotvalA[self.slot_I[k]] = np.eye(nz)
+            self.slotvalA[self.slot_u[k]] = 1.0
+            for i in range(nx):
+                self.slotvalA[self.slot_shi[k][i]] = -1.0
+                self.slotvalA[self.slot_slo[k][i]] = 1.0
+                self.slotvalA[self.slot_s[k][i]] = 1.0
+        # --- cost pattern (upper triangle)
+        pp = _Pattern((self.nv, self.nv))
+        self.slot_Pz = []
+        for k in range(N):
+            ids = np.full((nz, nz), -1)
+            for i in range(nz):
+                for j in range(i, nz):
+                    ids[i, j] = pp.add(self.iz(k) + i, self.iz(k) + j, 1, 1)[0, 0]
+            self.slot_Pz.append(ids)
+        self.slot_Pu = [pp.add(self.iu + k, self.iu + k, 1, 1)[0, 0] for k in range(N)]
+        self.slot_Ps = [pp.add(self.is_ + i, self.is_ + i, 1, 1)[0, 0] for i in range(N * nx)]
+        Pmat, self.permP = pp.finish()
+        self._pp = (np.array(pp.rows), np.array(pp.cols))
+        self.slotvalP = np.zeros(len(self.permP))
+        self.slotvalP[self.slot_Pu] = 2.0 * cfg.R
+        self.slotvalP[self.slot_Ps] = 2.0 * cfg.slack_l2
+        self.triu = np.triu_indices(nz)
+        self.l = np.full(nrow, -INF)
+        self.u = np.full(nrow, INF)
+        self.q = np.zeros(self.nv)
+        self.q[self.is_:] = cfg.slack_l1
+        self.l[r_u:r_hi] = -self.u_max
+        self.u[r_u:r_hi] = self.u_max
+        self.l[r_s:] = 0.0
+        # initial numeric values (identity dynamics) so setup sees a valid problem
+        for k in range(N):
+            self._set_A(k, np.eye(nz), np.zeros((nz, 1)))
+            self._set_D(k, np.eye(nx, nz))
+        Amat.data = self.slotvalA[self.permA]
+        Pmat.data = self.slotvalP[self.permP]
+        self.prob = osqp.OSQP()
+        self.prob.setup(Pmat, self.q, Amat, self.l, self.u, eps_abs=cfg.eps, eps_rel=cfg.eps,
+                        max_iter=cfg.max_iter, warm_starting=True, polishing=False, verbose=False)
+        self.prev_z: np.ndarray | None = None
+        self.prev_u: np.ndarray | None = None
+        self.last_D_key: bytes | None = None
+
+    def _set_A(self, k: int, A: np.ndarray, B: np.ndarray) -> None:
+        self.slotvalA[self.slot_B[k]] = -B
+        if k > 0:
+            self.slotvalA[self.slot_A[k - 1]] = -A
+
+    def _set_D(self, k: int, D: np.ndarray) -> None:
+        self.slotvalA[self.slot_Dhi[k]] = D
+        self.slotvalA[self.slot_Dlo[k]] = D
+
+    def linearisation_points(self, z0: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The previous plan shifted by one step (z_0..z_{N-1}, u_0..u_{N-1})."""
+        N = self.N
+        if self.prev_z is None or self.prev_u is None:
+            return np.tile(z0, (N, 1)), np.zeros(N)
+        zs = np.vstack([z0, self.prev_z[1:N]])
+        us = np.concatenate([self.prev_u[1:], self.prev_u[-1:]])
+        return zs, us
+
+    def solve(self, z0: np.ndarray, trans: list, decs: list, r: np.ndarray, beta: np.ndarray) -> QPResult:
+        """trans: N tuples (A_k, B_k, c_k) for k = 0..N-1; decs: N tuples (D_k, e_k, Rx) for z_1..z_N;
+        r: (N, nx) physical references for x_1..x_N; beta: (N, nx) tightening."""
+        t0 = time.perf_counter()
+        N, nz = self.N, self.nz
+        A0, B0, c0 = trans[0]
+        beq = np.empty(N * nz)
+        beq[0:nz] = A0 @ z0 + c0
+        self._set_A(0, A0, B0)
+        for k in range(1, N):
+            A, B, c = trans[k]
+            self._set_A(k, A, B)
+            beq[k * nz:(k + 1) * nz] = c
+        r_u, r_hi, r_lo, r_s, _ = self.rows
+        self.l[0:N * nz] = beq
+        self.u[0:N * nz] = beq
+        D_changed = False
+        hi = np.empty(N * self.nx)
+        lo = np.empty(N * self.nx)
+        for k in range(N):
+            D, e, _ = decs[k]
+            self._set_D(k, D)
+            hi[k * self.nx:(k + 1) * self.nx] = self.x_max - beta[k] - e
+            lo[k * self.nx:(k + 1) * self.nx] = -self.x_max + beta[k] - e
+            QD = self.Qx @ D
+            H = 2.0 * D.T @ QD
+            ids = self.slot_Pz[k]
+            vals = H[self.triu]
+            if np.any(self.slotvalP[ids[self.triu]] != vals):
+                self.slotvalP[ids[self.triu]] = vals
+                D_changed = True
+            self.q[self.iz(k):self.iz(k) + nz] = 2.0 * QD.T @ (e - r[k])
+        self.u[r_hi:r_lo] = hi
+        self.l[r_lo:r_s] = lo
+        if D_changed:
+            self.prob.update(Px=self.slotvalP[self.permP], Ax=self.slotvalA[self.permA],
+                             q=self.q, l=self.l, u=self.u)
+        else:
+            self.prob.update(Ax=self.slotvalA[self.permA], q=self.q, l=self.l, u=self.u)
+        t1 = time.perf_counter()
+        res = self.prob.solve(raise_error=False)
+        t2 = time.perf_counter()
+        status = res.info.status
+        sv = res.info.status_val
+        ok = sv in (osqp.SolverStatus.OSQP_SOLVED, osqp.SolverStatus.OSQP_SOLVED_INACCURATE)
+        x = res.x
+        if ok and x is not None and np.all(np.isfinite(x)):
+            z_plan = x[:N * nz].reshape(N, nz)
+            u_plan = np.clip(x[self.iu:self.iu + N], -self.u_max, self.u_max)
+            self.prev_z, self.prev_u = z_plan, u_plan
+            fallback = False
+        else:
+            ok = False
+            fallback = True
+            if self.prev_u is not None and self.prev_z is not None:
+                # shifted previous plan (the recursive-feasibility candidate)
+                u_plan = np.concatenate([self.prev_u[1:], self.prev_u[-1:]])
+                z_plan = np.vstack([self.prev_z[1:], self.prev_z[-1:]])
+            else:
+                u_plan = np.zeros(N)
+                z_plan = np.tile(z0, (N, 1))
+            self.prev_z, self.prev_u = z_plan, u_plan
+            self.prob.warm_start(x=np.zeros(self.nv))
+        return QPResult(u=float(u_plan[0]), z_plan=z_plan, u_plan=u_plan, status=str(status), ok=ok,
+                        iters=int(res.info.iter), build_us=(t1 - t0) * 1e6, solve_us=(t2 - t1) * 1e6,
+                        fallback=fallback)
+
+    def dense_problem(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """(P, q, A, l, u) of the QP last sent to OSQP, dense and with P symmetric (for tests)."""
+        nrow = self.rows[-1]
+        Ad = np.zeros((nrow, self.nv))
+        np.add.at(Ad, self._pa, self.slotvalA)
+        Pu = np.zeros((self.nv, self.nv))
+        np.add.at(Pu, self._pp, self.slotvalP)
+        P = Pu + Pu.T - np.diag(np.diag(Pu))
+        return P, self.q.copy(), Ad, self.l.copy(), self.u.copy()

@@ -1,0 +1,141 @@
+"""The latent-model interface shared by the linear and the deep family, and the belief filter.
+
+A model gives, around a point, the affine pieces the filter and the BMPC need:
+
+    z[t+1] ~ N(f(z, u), Q(z, u)),   f(z, u) ~= A z + B u + c        (transition)
+    o[t]   ~ N(h(z), R),            h(z)    ~= C z + d              (observation)
+    x[t]   ~ N(g(z), Rx),           g(z)    ~= D z + e              (decoder to physical space)
+
+Adaptive models expose a flat parameter vector theta and the gradient of the one-step predictive
+log-likelihood log p_theta(o[t+1] | z_t, u_t) with the belief (z_t, P_t) held fixed.
+"""
+
+from __future__ import annotations
+
+from abc import ABC, abstractmethod
+from dataclasses import dataclass
+
+import numpy as np
+
+LOG2PI = float(np.log(2.0 * np.pi))
+
+
+@dataclass(frozen=True)
+class Belief:
+    """Gaussian belief over the latent state: mean (nz,), cov (nz, nz)."""
+
+    mean: np.ndarray
+    cov: np.ndarray
+
+
+@dataclass(frozen=True)
+class Predictive:
+    """One-step predictive: latent prior (z_mean, z_cov) and observation density N(o_mean, o_cov)."""
+
+    z_mean: np.ndarray
+    z_cov: np.ndarray
+    o_mean: np.ndarray
+    o_cov: np.ndarray
+    C: np.ndarray  # observation Jacobian at z_mean
+
+
+@dataclass(frozen=True)
+class GradInfo:
+    """log p(o | z_prev, u_prev) with its gradient (p,) and the Jacobian (ny, p) of the predicted
+    observation mean with respect to theta (for Gauss-Newton preconditioning)."""
+
+    logp: float
+    grad: np.ndarray
+    jac: np.ndarray
+    o_cov: np.ndarray
+
+
+class LatentModel(ABC):
+    """A latent state-space model the filter, the surprise and the BMPC can use."""
+
+    family: str = "abstract"
+    nz: int = 2
+    ny: int = 2
+    nx: int = 2
+    adaptive: bool = False
+
+    @abstractmethod
+    def transition(self, z: np.ndarray, u: float, t: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(A, B, c) with f(z', u') ~= A z' + B u' + c near (z, u); f(z, u) exact at the point."""
+
+    @abstractmethod
+    def process_cov(self, z: np.ndarray, u: float) -> np.ndarray:
+        """Latent process-noise covariance Q (nz, nz)."""
+
+    @abstractmethod
+    def observation(self, z: np.ndarray, t: int) -> tuple[np.ndarray, np.ndarray]:
+        """(C, d) with h(z') ~= C z' + d near z."""
+
+    @abstractmethod
+    def obs_cov(self) -> np.ndarray:
+        """Observation-noise covariance R (ny, ny)."""
+
+    @abstractmethod
+    def decoder(self, z: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(D, e, Rx): x ~= D z + e with decoder covariance Rx (nx, nx)."""
+
+    def initial_belief(self) -> Belief:
+        return Belief(np.zeros(self.nz), 0.01 * np.eye(self.nz))
+
+    def transitions_along(self, zs: np.ndarray, us: np.ndarray, t: int) -> list:
+        """Linearisations along a plan: zs (N, nz), us (N,). Models may batch this."""
+        return [self.transition(zs[k], float(us[k]), t + k) for k in range(len(us))]
+
+    def decoders_along(self, zs: np.ndarray) -> list:
+        return [self.decoder(zs[k]) for k in range(len(zs))]
+
+    # ---- adaptation (adaptive models only)
+    def get_params(self) -> np.ndarray:
+        raise NotImplementedError
+
+    def set_params(self, theta: np.ndarray) -> None:
+        raise NotImplementedError
+
+    def param_blocks(self) -> dict[str, slice]:
+        """Named groups of theta (for the prior and the reporting)."""
+        raise NotImplementedError
+
+    def pred_loglik_grad(self, belief: Belief, u: float, y: np.ndarray, t: int) -> GradInfo:
+        raise NotImplementedError
+
+    def clone(self) -> LatentModel:
+        import copy
+
+        return copy.deepcopy(self)
+
+
+def gauss_logpdf(e: np.ndarray, S: np.ndarray) -> tuple[float, np.ndarray, float]:
+    """log N(e; 0, S), S^{-1} e, and e^T S^{-1} e."""
+    L = np.linalg.cholesky(S)
+    a = np.linalg.solve(L, e)
+    maha = float(a @ a)
+    logdet = 2.0 * float(np.sum(np.log(np.diag(L))))
+    Sinv_e = np.linalg.solve(L.T, a)
+    return -0.5 * (maha + logdet + len(e) * LOG2PI), Sinv_e, maha
+
+
+def predict(model: LatentModel, b: Belief, u: float, t: int) -> Predictive:
+    """EKF time update and observation predictive: z' = f(z,u), P' = A P A^T + Q, S = C P' C^T + R."""
+    A, B, c = model.transition(b.mean, u, t)
+    zm = A @ b.mean + B[:, 0] * u + c
+    P = A @ b.cov @ A.T + model.process_cov(b.mean, u)
+    P = 0.5 * (P + P.T)
+    C, d = model.observation(zm, t + 1)
+    om = C @ zm + d
+    S = C @ P @ C.T + model.obs_cov()
+    return Predictive(zm, P, om, 0.5 * (S + S.T), C)
+
+
+def update(model: LatentModel, pred: Predictive, y: np.ndarray) -> Belief:
+    """EKF measurement update (Joseph form)."""
+    C, P, S = pred.C, pred.z_cov, pred.o_cov
+    K = np.linalg.solve(S, C @ P).T
+    m = pred.z_mean + K @ (y - pred.o_mean)
+    IKC = np.eye(len(m)) - K @ C
+    Pn = IKC @ P @ IKC.T + K @ model.obs_cov() @ K.T
+    return Belief(m, 0.5 * (Pn + Pn.T))

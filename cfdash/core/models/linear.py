@@ -1,0 +1,166 @@
+"""Linear-Gaussian latent SSM (the paper's simulation variant) and its offline pre-training.
+
+    z[t+1] = A z[t] + B u[t] + w,  w ~ N(0, Q)
+    o[t]   = C z[t] + v,           v ~ N(0, R)
+    x[t]   = D z[t]                (decoder; D = I because physical states supervise it offline)
+
+theta = (vec A, vec B, vec C), row-major: 4 + 2 + 4 = 10 numbers, the parameters the paper adapts.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from functools import lru_cache
+
+import numpy as np
+
+from ..scenario import Scenario
+from .base import Belief, GradInfo, LatentModel, gauss_logpdf
+
+
+class LinearModel(LatentModel):
+    family = "linear"
+    adaptive = True
+
+    def __init__(self, A: np.ndarray, B: np.ndarray, C: np.ndarray, Q: np.ndarray, R: np.ndarray):
+        self.A, self.B, self.C = A.astype(float).copy(), B.astype(float).copy(), C.astype(float).copy()
+        self.Q, self.R = Q.astype(float).copy(), R.astype(float).copy()
+        self._zero2 = np.zeros(2)
+        self._eye = np.eye(2)
+        self._Rx = np.zeros((2, 2))
+
+    def transition(self, z, u, t):
+        return self.A, self.B, self._zero2
+
+    def process_cov(self, z, u):
+        return self.Q
+
+    def observation(self, z, t):
+        return self.C, self._zero2
+
+    def obs_cov(self):
+        return self.R
+
+    def decoder(self, z):
+        return self._eye, self._zero2, self._Rx
+
+    def transitions_along(self, zs, us, t):
+        item = (self.A, self.B, self._zero2)
+        return [item] * len(us)
+
+    def decoders_along(self, zs):
+        item = (self._eye, self._zero2, self._Rx)
+        return [item] * len(zs)
+
+    def get_params(self) -> np.ndarray:
+        return np.concatenate([self.A.ravel(), self.B.ravel(), self.C.ravel()])
+
+    def set_params(self, theta: np.ndarray) -> None:
+        self.A = theta[0:4].reshape(2, 2).copy()
+        self.B = theta[4:6].reshape(2, 1).copy()
+        self.C = theta[6:10].reshape(2, 2).copy()
+
+    def param_blocks(self) -> dict[str, slice]:
+        return {"A": slice(0, 4), "B": slice(4, 6), "C": slice(6, 10)}
+
+    def pred_loglik_grad(self, belief: Belief, u: float, y: np.ndarray, t: int) -> GradInfo:
+        """Exact gradient of log N(y; C(A mu + B u), C (A P A^T + Q) C^T + R) in theta.
+
+        With zp = A mu + B u, Sp = A P A^T + Q, S = C Sp C^T + R, e = y - C zp, g = S^-1 e and
+        W = (g g^T - S^-1) / 2:  d/dC = g zp^T + 2 W C Sp,  d/dA = C^T g mu^T + 2 C^T W C A P,
+        d/dB = C^T g u.
+        """
+        A, B, C = self.A, self.B, self.C
+        mu, P = belief.mean, belief.cov
+        zp = A @ mu + B[:, 0] * u
+        Sp = A @ P @ A.T + self.Q
+        S = C @ Sp @ C.T + self.R
+        e = y - C @ zp
+        logp, g, _ = gauss_logpdf(e, S)
+        Sinv = np.linalg.inv(S)
+        W = 0.5 * (np.outer(g, g) - Sinv)
+        CtW = C.T @ W
+        gA = np.outer(C.T @ g, mu) + 2.0 * CtW @ C @ A @ P
+        gB = (C.T @ g) * u
+        gC = np.outer(g, zp) + 2.0 * W @ C @ Sp
+        grad = np.concatenate([gA.ravel(), gB.ravel(), gC.ravel()])
+        # Jacobian of the predicted mean m = C (A mu + B u) in theta (row-major vec):
+        jac = np.zeros((2, 10))
+        for i in range(2):
+            for j in range(2):
+                jac[:, 2 * i + j] = C[:, i] * mu[j]   # dA_ij
+                jac[i, 6 + 2 * i + j] = zp[j]         # dC_ij
+            jac[:, 4 + i] = C[:, i] * u               # dB_i
+        return GradInfo(logp, grad, jac, S)
+
+
+@dataclass(frozen=True)
+class TrainingData:
+    """Nominal-regime trajectories: x (T+1, 2), y (T+1, 2), u (T,)."""
+
+    x: np.ndarray
+    y: np.ndarray
+    u: np.ndarray
+
+
+def simulate_nominal(scenario: Scenario, steps: int = 4000, seed: int = 12345) -> TrainingData:
+    """Drive the scenario's base plant (before any shift) with a random multi-level input.
+
+    Levels are uniform in +-0.9 u_max, held 1-20 steps: rich in frequency, and the states cover the
+    range the tracking task uses. The noise and nonlinearity are the plant's own.
+    """
+    rng = np.random.default_rng(seed)
+    A, B, C = scenario.A, scenario.B, scenario.C
+    x = np.zeros(2)
+    xs, ys, us = [x.copy()], [], []
+    u, hold = 0.0, 0
+    for _ in range(steps):
+        if hold <= 0:
+            u = rng.uniform(-0.9, 0.9) * scenario.u_max
+            hold = int(rng.integers(1, 21))
+        hold -= 1
+        ys.append(C @ x + scenario.sigma_v * rng.standard_normal(2))
+        us.append(u)
+        x = A @ x + B[:, 0] * u + np.array([scenario.rho * np.tanh(x[0]), 0.0]) \
+            + scenario.sigma_w * rng.standard_normal(2)
+        xs.append(x.copy())
+    ys.append(C @ x + scenario.sigma_v * rng.standard_normal(2))
+    return TrainingData(np.array(xs), np.array(ys), np.array(us))
+
+
+def fit_linear(data: TrainingData) -> LinearModel:
+    """Maximum-likelihood fit with the physical states supervising the latent coordinates (z = x).
+
+    With z observed, the ELBO of the linear-Gaussian SSM is maximised in closed form: least squares
+    for (A, B) and C, and the residual covariances for Q and R (the M-step of EM).
+    """
+    X, Y, U = data.x, data.y, data.u
+    Phi = np.hstack([X[:-1], U[:, None]])
+    W, *_ = np.linalg.lstsq(Phi, X[1:], rcond=None)
+    A, B = W[:2].T, W[2:3].T
+    res = X[1:] - Phi @ W
+    Q = np.cov(res.T) + 1e-8 * np.eye(2)
+    Cw, *_ = np.linalg.lstsq(X, Y, rcond=None)
+    C = Cw.T
+    ro = Y - X @ Cw
+    R = np.cov(ro.T) + 1e-8 * np.eye(2)
+    return LinearModel(A, B, C, Q, R)
+
+
+@lru_cache(maxsize=32)
+def _pretrained(key: tuple, scenario_json: str) -> LinearModel:
+    import json
+
+    from ..scenario import parse_scenario
+
+    sc = parse_scenario(json.loads(scenario_json))
+    return fit_linear(simulate_nominal(sc))
+
+
+def pretrained_linear(scenario: Scenario) -> LinearModel:
+    """The pre-trained model for a scenario's base plant (cached; a fresh copy each call)."""
+    import json
+
+    d = scenario.to_dict()
+    d["shifts"] = []  # the model never sees data from after a shift
+    return _pretrained(scenario.plant_key() + (scenario.u_max,), json.dumps(d)).clone()  # type: ignore[return-value]

@@ -1,0 +1,81 @@
+"""The benchmark plant of SPEC section 1 with its shift schedule.
+
+    x[t+1] = A(t) x[t] + B(t) u[t] + [rho tanh(x1[t]), 0]^T + w[t],  w ~ N(0, sigma_w^2 I)
+    y[t]   = C(t) x[t] + v[t],                                     v ~ N(0, sigma_v^2 I)
+
+Shifts compose in order: each one moves its matrix from the value it had at `at` towards its
+final value with kappa(t). Live shifts are appended with `add_shift` and apply from their `at`.
+Noise comes from one generator per plant, seeded, drawn in a fixed order, so the same seed gives
+the same noise sequence for every controller.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .scenario import Scenario, Shift
+
+
+class ShiftSchedule:
+    """Piecewise matrix schedule M(t) for targets A, B, C."""
+
+    def __init__(self, base: dict[str, np.ndarray], shifts: tuple[Shift, ...] = ()):
+        self.base = {k: v.copy() for k, v in base.items()}
+        self.shifts: list[Shift] = []
+        self._start: list[np.ndarray] = []  # M(at) for each shift, fixed when it is added
+        self._final: list[np.ndarray] = []
+        for s in shifts:
+            self.add(s)
+
+    def _value(self, target: str, t: int, upto: int) -> np.ndarray:
+        m = self.base[target].copy()
+        for i in range(upto):
+            s = self.shifts[i]
+            if s.target == target and t >= s.at:
+                m = m + s.kappa(t) * (self._final[i] - self._start[i])
+        return m
+
+    def add(self, s: Shift) -> None:
+        # M(at) includes every earlier shift evaluated at `at`.
+        start = self._value(s.target, s.at, len(self.shifts))
+        final = s.to.copy() if s.to is not None else start + s.add  # type: ignore[operator]
+        self.shifts.append(s)
+        self._start.append(start)
+        self._final.append(final)
+
+    def at(self, target: str, t: int) -> np.ndarray:
+        return self._value(target, t, len(self.shifts))
+
+
+class Plant:
+    """Simulates the true system; only `oracle` may read `matrices(t)`."""
+
+    def __init__(self, scenario: Scenario, seed: int):
+        self.scenario = scenario
+        self.schedule = ShiftSchedule({"A": scenario.A, "B": scenario.B, "C": scenario.C},
+                                      scenario.shifts)
+        self.rng = np.random.default_rng(seed)
+        self.x = scenario.x0.astype(float).copy()
+        self.t = 0
+
+    def add_shift(self, s: Shift) -> None:
+        self.schedule.add(s)
+
+    def matrices(self, t: int | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        t = self.t if t is None else t
+        return self.schedule.at("A", t), self.schedule.at("B", t), self.schedule.at("C", t)
+
+    def observe(self) -> np.ndarray:
+        """y[t] = C(t) x[t] + v[t]."""
+        C = self.schedule.at("C", self.t)
+        return C @ self.x + self.scenario.sigma_v * self.rng.standard_normal(2)
+
+    def step(self, u: float) -> None:
+        """Advance x[t] -> x[t+1] with input u[t]."""
+        sc = self.scenario
+        A = self.schedule.at("A", self.t)
+        B = self.schedule.at("B", self.t)
+        nl = np.array([sc.rho * np.tanh(self.x[0]), 0.0])
+        w = sc.sigma_w * self.rng.standard_normal(2)
+        self.x = A @ self.x + B[:, 0] * u + nl + w
+        self.t += 1

@@ -1,0 +1,68 @@
+"""Chance-constraint tightening from the propagated predictive covariance and from surprise.
+
+For the box |x_i| <= x_max_i each side is a linear constraint G(x) = +-x_i - x_max_i with Lipschitz
+constant L_g = 1, so P(G <= 0) >= 1 - delta holds when the predicted mean satisfies
+G(x_hat) <= -beta with
+
+    beta_{i,k} = q_{1-delta} sqrt([D_k Sigma_k D_k^T + Rx]_{ii}) + c_i * s_bar,
+
+where Sigma_{k+1} = A_k Sigma_k A_k^T + Q_k (Sigma_0 = current belief covariance), q the standard
+normal quantile, and s_bar the smoothed normalised surprise. The marginal standard deviation is the
+exact sigma for a single linear constraint; it is never larger than sqrt(lambda_max) (the paper's
+Lemma 1 uses the latter). beta is capped at `cap` * x_max so the tightened box never vanishes.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from statistics import NormalDist
+
+import numpy as np
+
+
+@dataclass(frozen=True)
+class TighteningConfig:
+    delta: float = 0.05
+    use_covariance: bool = True
+    surprise_gain: float = 0.02     # c_i, in units of the bound, per unit of normalised surprise
+    surprise_cap: float = 10.0      # s_bar is clipped here before it enters beta
+    fixed_margin: float = 0.0       # robust MPC: a constant fraction of x_max
+    cap: float = 0.9
+
+    def __post_init__(self) -> None:
+        if not 0.0 < self.delta < 0.5:
+            raise ValueError(f"delta must be in (0, 0.5), got {self.delta}")
+        if self.surprise_gain < 0 or self.fixed_margin < 0:
+            raise ValueError("surprise_gain and fixed_margin must be >= 0")
+        if not 0.0 < self.cap < 1.0:
+            raise ValueError(f"cap must be in (0, 1), got {self.cap}")
+
+    @property
+    def quantile(self) -> float:
+        return NormalDist().inv_cdf(1.0 - self.delta)
+
+
+def propagate_cov(Sigma0: np.ndarray, As: list[np.ndarray], Qs: list[np.ndarray]) -> list[np.ndarray]:
+    """[Sigma_1, ..., Sigma_N] with Sigma_{k+1} = A_k Sigma_k A_k^T + Q_k."""
+    out = []
+    S = Sigma0
+    for A, Q in zip(As, Qs):
+        S = A @ S @ A.T + Q
+        out.append(S)
+    return out
+
+
+def tightening(cfg: TighteningConfig | None, x_max: np.ndarray, phys_vars: np.ndarray,
+               s_bar: float) -> np.ndarray:
+    """beta (N, nx) from the physical marginal variances phys_vars (N, nx)."""
+    N, nx = phys_vars.shape
+    if cfg is None:
+        return np.zeros((N, nx))
+    beta = np.zeros((N, nx))
+    if cfg.use_covariance:
+        beta += cfg.quantile * np.sqrt(np.maximum(phys_vars, 0.0))
+    if cfg.surprise_gain > 0:
+        beta += cfg.surprise_gain * min(max(s_bar, 0.0), cfg.surprise_cap) * x_max[None, :]
+    if cfg.fixed_margin > 0:
+        beta += cfg.fixed_margin * x_max[None, :]
+    return np.minimum(beta, cfg.cap * x_max[None, :])

@@ -1,0 +1,1 @@
+"""Experiments: controller comparisons, Monte Carlo sweeps and the paper's figures."""
