@@ -114,7 +114,10 @@ class Controller:
         self.u_max = float(scenario.u_max)
         self.mpc = BMPC(self.mpc_cfg, model.nz, model.nx, self.x_max, self.u_max)
         self.monitor = SurpriseMonitor(spec.adapt.surprise_smoothing if spec.adapt else 0.1)
-        self.adapter = Adapter(model, spec.adapt) if (spec.adapt and model.adaptive) else None
+        acfg = spec.adapt
+        if acfg is not None and hasattr(model, "adapt_config"):
+            acfg = model.adapt_config(acfg)  # a model family may rescale epsilon / the prior for its theta
+        self.adapter = Adapter(model, acfg) if (acfg and model.adaptive) else None
         self.belief: Belief | None = None
         self.u_prev = 0.0
         self.N = self.mpc_cfg.horizon
