@@ -1,0 +1,205 @@
+"""What the live panel draws, as pure functions of step records (SPEC section 7).
+
+No viser here: `server.panel` owns the GUI handles and the threads; this module turns a window of
+step records (and, in compare mode, the paired baseline run's records) into uPlot data tuples and
+phase-plane geometry, so the arithmetic can be tested without a browser.
+
+Charts (uPlot aligned mode, x = step t):
+
+    x1        r, x1, x_hat1, baseline x1                      and the shift marker
+    x2        x2, x_hat2, baseline x2
+    u         u, +u_max, -u_max, baseline u
+    surprise  S raw, S normalised, alpha (right axis), baseline S normalised
+    cfi       CFI, the 1.0 line (the rate limit), baseline CFI
+    tighten   beta1, beta2 (left); x_max1, x_tight1, x_max2, x_tight2 (right)
+
+The shift marker is a series on its own fixed scale [0, 1]: -1 (below the plot, clipped) except at
+the first sample at or after each shift time, where it is 1, so the line draws a full-height spike.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+# Colours: cf run in saturated hues, the paired baseline in orange; bounds in red.
+BLUE, GREEN, GREY, RED, ORANGE, PURPLE, TEAL = ("#1f77b4", "#2ca02c", "#7f7f7f", "#d62728", "#ff7f0e",
+                                                 "#9467bd", "#17becf")
+
+
+@dataclass(frozen=True)
+class Line:
+    """One uPlot series: `get(record) -> float`; `baseline` reads the paired run's record."""
+
+    label: str
+    get: Callable[[dict], float]
+    stroke: str
+    width: float = 1.5
+    dash: tuple[float, ...] | None = None
+    scale: str = "y"
+    baseline: bool = False
+
+
+@dataclass(frozen=True)
+class Chart:
+    key: str
+    title: str
+    lines: tuple[Line, ...]
+    right_scale: str | None = None          # a second y scale drawn on the right axis
+    right_label: str = ""
+    y_label: str = ""
+    extra_scales: dict[str, Any] = field(default_factory=dict)
+
+
+def _i(key: str, i: int) -> Callable[[dict], float]:
+    return lambda r: r[key][i]
+
+
+def _b(key: str, i: int | None = None) -> Callable[[dict], float]:
+    if i is None:
+        return lambda r: r["bounds"][key]
+    return lambda r: r["bounds"][key][i]
+
+
+CHARTS: tuple[Chart, ...] = (
+    Chart("x1", "x1 vs reference", (
+        Line("r", lambda r: r["r"], GREY, 1.5, (6, 4)),
+        Line("x1", _i("x", 0), BLUE, 2.0),
+        Line("x_hat1", _i("x_hat", 0), GREEN, 1.5, (3, 3)),
+        Line("x1 baseline", _i("x", 0), ORANGE, 1.5, baseline=True),
+    ), y_label="x1"),
+    Chart("x2", "x2 (regulated to 0)", (
+        Line("x2", _i("x", 1), BLUE, 2.0),
+        Line("x_hat2", _i("x_hat", 1), GREEN, 1.5, (3, 3)),
+        Line("x2 baseline", _i("x", 1), ORANGE, 1.5, baseline=True),
+    ), y_label="x2"),
+    Chart("u", "input u and its bounds", (
+        Line("u", lambda r: r["u"], BLUE, 2.0),
+        Line("+u_max", _b("u_max"), RED, 1.0, (6, 4)),
+        Line("-u_max", lambda r: -r["bounds"]["u_max"], RED, 1.0, (6, 4)),
+        Line("u baseline", lambda r: r["u"], ORANGE, 1.5, baseline=True),
+    ), y_label="u"),
+    Chart("surprise", "surprise: raw, normalised; alpha (right)", (
+        Line("S raw", lambda r: r["surprise"], PURPLE, 1.0),
+        Line("S norm", lambda r: r["surprise_norm"], RED, 2.0),
+        Line("alpha", lambda r: r["alpha"], GREEN, 1.5, scale="alpha"),
+        Line("S norm baseline", lambda r: r["surprise_norm"], ORANGE, 1.5, baseline=True),
+    ), right_scale="alpha", right_label="alpha", y_label="S"),
+    Chart("cfi", "CFI = ||dtheta|| / epsilon (limit 1.0)", (
+        Line("CFI", lambda r: r["cfi"], BLUE, 2.0),
+        Line("1.0", lambda r: 1.0, RED, 1.0, (6, 4)),
+        Line("CFI baseline", lambda r: r["cfi"], ORANGE, 1.5, baseline=True),
+    ), y_label="CFI", extra_scales={"y": {"range": (0.0, 1.2)}}),
+    Chart("tighten", "tightening beta (left) vs bounds (right)", (
+        Line("beta1", _i("beta", 0), BLUE, 2.0),
+        Line("beta2", _i("beta", 1), TEAL, 2.0),
+        Line("x_max1", _b("x_max", 0), RED, 1.0, (6, 4), scale="bound"),
+        Line("x_tight1", _b("x_tight", 0), BLUE, 1.0, (2, 2), scale="bound"),
+        Line("x_max2", _b("x_max", 1), PURPLE, 1.0, (6, 4), scale="bound"),
+        Line("x_tight2", _b("x_tight", 1), TEAL, 1.0, (2, 2), scale="bound"),
+        Line("beta1 baseline", _i("beta", 0), ORANGE, 1.5, baseline=True),
+    ), right_scale="bound", right_label="bound", y_label="beta"),
+)
+
+
+def uplot_config(chart: Chart, compare: bool) -> dict[str, Any]:
+    """Keyword arguments for `gui.add_uplot` (minus `data`): series, scales, axes, title."""
+    series: list[dict[str, Any]] = [{"label": "t"}]
+    for ln in chart.lines:
+        s: dict[str, Any] = {"label": ln.label, "stroke": ln.stroke, "width": ln.width, "scale": ln.scale,
+                             "points": {"show": False}}
+        if ln.dash:
+            s["dash"] = ln.dash
+        if ln.baseline and not compare:
+            s["show"] = False
+        series.append(s)
+    series.append({"label": "shift", "stroke": ORANGE, "width": 2.0, "scale": "mark",
+                   "points": {"show": False}})
+    scales: dict[str, Any] = {"x": {"time": False}, "mark": {"range": (0.0, 1.0)}}
+    scales.update(chart.extra_scales)
+    axes: list[dict[str, Any]] = [{"label": "step"}, {"label": chart.y_label, "size": 48}]
+    if chart.right_scale:
+        axes.append({"scale": chart.right_scale, "side": 1, "label": chart.right_label, "size": 48,
+                     "grid": {"show": False}})
+    return {"series": tuple(series), "scales": scales, "axes": tuple(axes), "title": chart.title}
+
+
+def _val(get: Callable[[dict], float], rec: dict | None) -> float:
+    if rec is None:
+        return math.nan
+    try:
+        v = float(get(rec))
+    except (KeyError, IndexError, TypeError, ValueError):
+        return math.nan
+    return v
+
+
+def marker(t: np.ndarray, shift_times: list[int]) -> np.ndarray:
+    """-1 everywhere, 1 at the first sample at or after each shift time inside the window."""
+    m = np.full(t.shape, -1.0)
+    if t.size == 0:
+        return m
+    for ts in shift_times:
+        if t[0] <= ts <= t[-1]:
+            m[int(np.searchsorted(t, ts))] = 1.0
+    return m
+
+
+def chart_data(chart: Chart, recs: list[dict], base_by_t: dict[int, dict] | None,
+               shift_times: list[int]) -> tuple[np.ndarray, ...]:
+    """The uPlot data tuple (t, one array per line, marker) for a window of records."""
+    t = np.array([r["t"] for r in recs], dtype=float)
+    cols: list[np.ndarray] = [t]
+    for ln in chart.lines:
+        if ln.baseline:
+            if base_by_t is None:
+                # Hidden series still needs finite numbers or uPlot's auto-range can break.
+                cols.append(np.zeros(len(recs)))
+                continue
+            cols.append(np.array([_val(ln.get, base_by_t.get(int(r["t"]))) for r in recs], dtype=float))
+        else:
+            cols.append(np.array([_val(ln.get, r) for r in recs], dtype=float))
+    cols.append(marker(t, shift_times))
+    return tuple(cols)
+
+
+# ----------------------------------------------------------------------------- phase plane
+
+def box_segments(half: np.ndarray | list[float], z: float = 0.0) -> np.ndarray:
+    """The rectangle |x1| <= half[0], |x2| <= half[1] as 4 line segments, shape (4, 2, 3)."""
+    a, b = float(half[0]), float(half[1])
+    c = np.array([[-a, -b, z], [a, -b, z], [a, b, z], [-a, b, z]])
+    return np.stack([np.stack([c[i], c[(i + 1) % 4]]) for i in range(4)])
+
+
+def ellipse_segments(center: list[float] | np.ndarray, cov: list[list[float]] | np.ndarray,
+                     k: float, n: int = 48, z: float = 0.0) -> np.ndarray:
+    """The ellipse {x : (x - c)^T cov^-1 (x - c) = k^2} as n segments, shape (n, 2, 3).
+
+    With k = sqrt(chi2_2(0.95)) = 2.448 this is the 95 % belief region of a 2-D Gaussian.
+    """
+    P = np.asarray(cov, dtype=float)
+    P = 0.5 * (P + P.T)
+    w, V = np.linalg.eigh(P)
+    w = np.clip(w, 0.0, None)
+    th = np.linspace(0.0, 2.0 * math.pi, n + 1)
+    circle = np.stack([np.cos(th), np.sin(th)])                 # (2, n+1)
+    pts = (V @ (np.sqrt(w)[:, None] * circle)).T * k + np.asarray(center, dtype=float)[:2]
+    p3 = np.column_stack([pts, np.full(n + 1, z)])
+    return np.stack([p3[:-1], p3[1:]], axis=1)
+
+
+def polyline_segments(xy: np.ndarray | list, z: float = 0.0) -> np.ndarray:
+    """Consecutive points (M, 2) as M-1 segments (M-1, 2, 3); a degenerate segment if M < 2."""
+    p = np.asarray(xy, dtype=float).reshape(-1, 2)
+    if len(p) < 2:
+        p = np.vstack([p, p]) if len(p) else np.zeros((2, 2))
+    p3 = np.column_stack([p, np.full(len(p), z)])
+    return np.stack([p3[:-1], p3[1:]], axis=1)
+
+
+CHI2_95_2D = 2.4477468306808166   # sqrt of the 95 % quantile of chi-square with 2 degrees of freedom
