@@ -85,7 +85,8 @@ class _Feed:
     def __init__(self, manager: Any, run_id: str, info: dict):
         self.run_id = run_id
         self.records: deque[dict] = deque(maxlen=HISTORY)
-        self.shift_times: list[int] = _scheduled_shift_times(info)
+        self.shift_times: list[int] = _scheduled_shift_times(info) + [
+            int(e["at"]) for e in info.get("shifts") or [] if isinstance(e, dict) and isinstance(e.get("at"), int)]
         self.events: deque[str] = deque(maxlen=8)
         self.state = info.get("state", "?")
         self.version = 0
