@@ -9,7 +9,7 @@ by a dashed line plus a shaded region from t_s on, as in the paper.
 from __future__ import annotations
 
 import os
-from typing import Callable
+from collections.abc import Callable
 
 import numpy as np
 

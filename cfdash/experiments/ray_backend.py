@@ -8,7 +8,8 @@ have cfdash installed (same version) since tasks import it.
 
 from __future__ import annotations
 
-from typing import Any, Callable, Sequence
+from collections.abc import Callable, Sequence
+from typing import Any
 
 
 def ray_available() -> bool:

@@ -151,7 +151,7 @@ def aggregate(scenarios: dict, seeds: list[int], raw: dict[tuple[str, str], list
                                 "worst_freq": kt / viol.shape[0], "worst_lo": tlo, "worst_hi": thi,
                                 "verdict": _chance_verdict(lo, hi, DELTA)}
             entry["controllers"][ctrl] = {"metrics": met, "chance": chance,
-                                          "per_seed": [{"seed": s, **row} for s, row in zip(seeds, rows)]}
+                                          "per_seed": [{"seed": s, **row} for s, row in zip(seeds, rows, strict=True)]}
         out[scn] = entry
     return out
 
@@ -502,7 +502,7 @@ def main(args: argparse.Namespace) -> int:
     for s in TABLE_SCENARIOS:
         for c in ctrls:
             raw[(s, c)] = [None] * len(seeds)  # type: ignore[list-item]
-    for j, r in zip(jobs, results):
+    for j, r in zip(jobs, results, strict=True):
         raw[(j[0].name, j[1])][seeds.index(j[3])] = r
     traces: dict[str, dict[str, dict[str, np.ndarray]]] = {}
     for (s, c), runs in raw.items():
@@ -553,7 +553,7 @@ def _recordings(out: str, scenarios: dict, args: argparse.Namespace) -> dict[str
     except Exception as e:  # a recording is a by-product: never lose the results for it
         log.warning("Rerun recordings failed: %s: %s", type(e).__name__, e)
         return {s: None for s in scenarios}
-    return dict(zip(scenarios, paths))
+    return dict(zip(scenarios, paths, strict=True))
 
 
 def _json_default(o: Any) -> Any:

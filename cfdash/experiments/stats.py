@@ -8,8 +8,8 @@ them), so comparisons use paired differences per seed, which removes the noise c
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Sequence
 
 import numpy as np
 
@@ -51,7 +51,7 @@ def paired_diff_ci(a: Sequence[float | None], b: Sequence[float | None], level: 
     """Interval of mean(a_i - b_i) over the pairs where both are present (same seed i)."""
     if len(a) != len(b):
         raise ValueError(f"paired samples must have the same length, got {len(a)} and {len(b)}")
-    d = [x - y for x, y in zip(a, b) if x is not None and y is not None]
+    d = [x - y for x, y in zip(a, b, strict=True) if x is not None and y is not None]
     return mean_ci(d, level)
 
 

@@ -17,7 +17,8 @@ import os
 import sys
 import time
 import traceback
-from typing import Any, Callable, Sequence
+from collections.abc import Callable, Sequence
+from typing import Any
 
 RUN_KEYS = ("scenario", "controller", "model", "seed")
 TIMING_KEYS = ("step_us_median", "step_us_p99", "wall_s")
