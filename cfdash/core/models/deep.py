@@ -1,0 +1,674 @@
+"""Deep SSSM: the paper's MLP latent model, trained offline by SVI, adapted online (`--model deep`).
+
+Four heads, each a multi-layer perceptron with two ReLU hidden layers producing a mean and a diagonal
+covariance, plus a linear skip path K (the "linear part" of the same network):
+
+    transition   p(z' | z, u) = N(K_f [z; u] + m_f([z; u]),  diag exp lv_f([z; u]))
+    observation  p(o | z)     = N(K_o z + m_o(z),            diag exp lv_o(z))
+    decoder      p(x | z)     = N(K_d z + m_d(z),            diag exp lv_d(z))
+    encoder      q(z_t | z_{t-1}, u_{t-1}, o_t) = N(K_q [z; u; o] + m_q(.), diag exp lv_q(.))
+                 (t = 0 of a window: q0(z_0 | o_0) = N(K_0 o_0, diag exp lv_0))
+
+with [m, lv] = W3 relu(W2 relu(W1 a + b1) + b2) + b3 and lv clamped to [LV_MIN, LV_MAX].
+
+Offline (`train_deep`, torch, float64): maximise the filtering ELBO on nominal-regime windows
+
+    sum_t E_q[log p(o_t | z_t) + log p(x_t | z_t)] - beta_k KL(q(z_t | .) || p(z_t | z_{t-1}, u_{t-1}))
+
+with reparameterised samples of z, the physical state x supervising the decoder, and KL annealing
+(beta_k ramps 0.1 -> 1). The linear skips start at the least-squares fit and the MLP outputs at 0.
+
+Online (`DeepModel`, numpy only): the EKF of models/base.py runs on exact local linearisations. A
+ReLU MLP is piecewise linear, so its Jacobian is W3 diag(mask2) W2 diag(mask1) W1, batched over the
+horizon. The encoder is the amortised inference network of the ELBO; online the belief comes from
+the EKF on the same transition and observation model (it gives the covariance the tightening needs).
+
+theta (the online-adapted subset, `adapt`):
+    'skip' (default)  the linear skips of transition and observation: K_f = [A | B] (nz^2 + nz) and
+                      K_o = C (ny nz); 10 numbers for nz = 2, blocks 'A', 'B', 'C'.
+    'head'            the mean rows of the last layer (W3, b3) of transition and observation
+                      ((nz + ny)(H + 1) numbers), blocks 'A' (transition head), 'C' (observation).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+import os
+import sys
+from dataclasses import asdict, dataclass
+from functools import lru_cache
+from pathlib import Path
+
+import numpy as np
+
+from ..scenario import Scenario
+from .base import Belief, GradInfo, LatentModel, gauss_logpdf, predict, update
+
+LV_MIN = math.log(1e-7)
+LV_MAX = math.log(1.0)
+HEADS = ("trans", "obs", "dec", "enc")
+ASSET = Path(__file__).resolve().parents[2] / "assets" / "deep_default.npz"
+FORMAT = "cfdash-deep-sssm/1"
+
+
+# --------------------------------------------------------------------------------------------- config
+@dataclass(frozen=True)
+class TrainConfig:
+    """Architecture and offline training settings (all stored in the checkpoint)."""
+
+    nz: int = 2
+    hidden: int = 32
+    epochs: int = 120
+    n_traj: int = 4
+    traj_steps: int = 4000
+    window: int = 32
+    stride: int = 16
+    batch: int = 64
+    lr: float = 3e-3
+    lr_final: float = 3e-4
+    kl_start: float = 0.1
+    kl_anneal: float = 0.3      # fraction of the iterations over which beta ramps to 1
+    u_frac: float = 0.9         # exciting input levels uniform in +-u_frac u_max
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        if not 0.0 < self.u_frac <= 1.0:
+            raise ValueError(f"u_frac must be in (0, 1], got {self.u_frac}")
+        if self.nz < 1 or self.hidden < 2:
+            raise ValueError(f"need nz >= 1 and hidden >= 2, got nz={self.nz}, hidden={self.hidden}")
+        if self.epochs < 1 or self.n_traj < 1 or self.batch < 1:
+            raise ValueError(f"epochs, n_traj and batch must be >= 1, got {self.epochs}, {self.n_traj}, "
+                             f"{self.batch}")
+        if not 2 <= self.window <= self.traj_steps:
+            raise ValueError(f"window must be in [2, traj_steps], got {self.window}")
+        if self.stride < 1:
+            raise ValueError(f"stride must be >= 1, got {self.stride}")
+        if not 0 < self.lr_final <= self.lr:
+            raise ValueError(f"need 0 < lr_final <= lr, got {self.lr_final}, {self.lr}")
+        if not 0.0 <= self.kl_anneal < 1.0 or not 0.0 < self.kl_start <= 1.0:
+            raise ValueError("kl_anneal must be in [0, 1) and kl_start in (0, 1]")
+
+
+def plant_key(scenario: Scenario) -> list[float]:
+    """What the nominal-regime model depends on: A, B, C, rho, sigma_w, sigma_v and u_max."""
+    k = scenario.plant_key()
+    return [float(v) for v in (*k[0], *k[1], *k[2], *k[3:])] + [float(scenario.u_max)]
+
+
+# ------------------------------------------------------------------------------------- numpy MLPs
+class _Head:
+    """One head: mean = K a + W3[:dm] h2 + b3[:dm], lv = clamp(W3[dm:] h2 + b3[dm:]), a (n, din)."""
+
+    def __init__(self, p: dict[str, np.ndarray], name: str):
+        self.W1, self.b1 = p[f"{name}.W1"], p[f"{name}.b1"]
+        self.W2, self.b2 = p[f"{name}.W2"], p[f"{name}.b2"]
+        self.W3, self.b3 = p[f"{name}.W3"], p[f"{name}.b3"]
+        self.K = p[f"{name}.K"]
+        self.dm = self.K.shape[0]
+
+    def eval(self, a: np.ndarray, jac: bool = True) -> dict[str, np.ndarray]:
+        """mean (n, dm), var (n, dm) and, with jac, Jm (n, dm, din), Jlv (n, dm, din), h2, M, live."""
+        dm = self.dm
+        a1 = a @ self.W1.T + self.b1
+        m1 = a1 > 0.0
+        h1 = a1 * m1
+        a2 = h1 @ self.W2.T + self.b2
+        m2 = a2 > 0.0
+        h2 = a2 * m2
+        out = h2 @ self.W3.T + self.b3
+        lv_raw = out[:, dm:]
+        live = (lv_raw > LV_MIN) & (lv_raw < LV_MAX)
+        lv = np.clip(lv_raw, LV_MIN, LV_MAX)
+        r = {"mean": a @ self.K.T + out[:, :dm], "var": np.exp(lv), "h2": h2}
+        if jac:
+            M = (m2[:, :, None] * self.W2) @ (m1[:, :, None] * self.W1)   # d h2 / d a, (n, H, din)
+            J = self.W3 @ M                                                # (n, 2 dm, din)
+            r["Jm"] = self.K[None] + J[:, :dm]
+            r["Jlv"] = J[:, dm:] * live[:, :, None]
+            r["M"] = M
+            r["live"] = live
+        return r
+
+
+def _logpdf_terms(e: np.ndarray, S: np.ndarray) -> tuple[float, np.ndarray, np.ndarray]:
+    logp, g, _ = gauss_logpdf(e, S)
+    Sinv = np.linalg.inv(S)
+    return logp, g, Sinv
+
+
+class DeepModel(LatentModel):
+    """The deep SSSM behind the LatentModel interface (numpy inference, exact ReLU Jacobians)."""
+
+    family = "deep"
+    adaptive = True
+
+    def __init__(self, params: dict[str, np.ndarray], meta: dict, adapt: str = "skip"):
+        if adapt not in ("skip", "head"):
+            raise ValueError(f"adapt must be 'skip' or 'head', got {adapt!r}")
+        self.params = {k: np.array(v, dtype=float, copy=True) for k, v in params.items()}
+        self.meta = meta
+        self.adapt = adapt
+        self.nz = int(meta["nz"])
+        self.ny = 2
+        self.nx = 2
+        self.hidden = int(meta["hidden"])
+        self._build()
+
+    def _build(self) -> None:
+        p = self.params
+        self.f = _Head(p, "trans")
+        self.o = _Head(p, "obs")
+        self.d = _Head(p, "dec")
+        self._qcache: dict[bytes, np.ndarray] = {}
+        self._R_last: np.ndarray | None = None
+        nz, ny, H = self.nz, self.ny, self.hidden
+        if self.adapt == "skip":
+            self._blocks = {"A": slice(0, nz * nz), "B": slice(nz * nz, nz * nz + nz),
+                            "C": slice(nz * nz + nz, nz * nz + nz + ny * nz)}
+        else:
+            nA = nz * (H + 1)
+            self._blocks = {"A": slice(0, nA), "C": slice(nA, nA + ny * (H + 1))}
+        self._p = max(s.stop for s in self._blocks.values())
+
+    # ---------------------------------------------------------------- LatentModel: local models
+    def transition(self, z, u, t):
+        a = np.empty((1, self.nz + 1))
+        a[0, :self.nz] = z
+        a[0, self.nz] = u
+        r = self.f.eval(a)
+        J = r["Jm"][0]
+        A = J[:, :self.nz]
+        B = J[:, self.nz:]
+        c = r["mean"][0] - A @ z - B[:, 0] * u
+        self._remember_q(z, u, r["var"][0])
+        return A, B, c
+
+    def _remember_q(self, z, u, var) -> None:
+        if len(self._qcache) > 64:
+            self._qcache.clear()
+        self._qcache[np.asarray(z, float).tobytes() + np.float64(u).tobytes()] = var
+
+    def process_cov(self, z, u):
+        key = np.asarray(z, float).tobytes() + np.float64(u).tobytes()
+        var = self._qcache.get(key)
+        if var is None:
+            a = np.concatenate([np.asarray(z, float), [float(u)]])[None]
+            var = self.f.eval(a, jac=False)["var"][0]
+            self._remember_q(z, u, var)
+        return np.diag(var)
+
+    def observation(self, z, t):
+        r = self.o.eval(np.asarray(z, float)[None])
+        C = r["Jm"][0]
+        d = r["mean"][0] - C @ z
+        self._R_last = np.diag(r["var"][0])
+        return C, d
+
+    def obs_cov(self):
+        """R at the point of the last `observation` call (the EKF always calls them in that order)."""
+        if self._R_last is None:
+            self.observation(np.zeros(self.nz), 0)
+        return self._R_last
+
+    def decoder(self, z):
+        r = self.d.eval(np.asarray(z, float)[None])
+        D = r["Jm"][0]
+        return D, r["mean"][0] - D @ z, np.diag(r["var"][0])
+
+    def transitions_along(self, zs, us, t):
+        n = len(us)
+        a = np.empty((n, self.nz + 1))
+        a[:, :self.nz] = zs[:n]
+        a[:, self.nz] = us
+        r = self.f.eval(a)
+        Jm, mean, var = r["Jm"], r["mean"], r["var"]
+        out = []
+        for k in range(n):
+            A = Jm[k, :, :self.nz]
+            B = Jm[k, :, self.nz:]
+            c = mean[k] - A @ zs[k] - B[:, 0] * us[k]
+            out.append((A, B, c))
+            self._remember_q(zs[k], float(us[k]), var[k])
+        return out
+
+    def decoders_along(self, zs):
+        r = self.d.eval(np.asarray(zs, float))
+        Jm, mean, var = r["Jm"], r["mean"], r["var"]
+        return [(Jm[k], mean[k] - Jm[k] @ zs[k], np.diag(var[k])) for k in range(len(zs))]
+
+    def initial_belief(self) -> Belief:
+        """The latent point that decodes to the origin (Newton on the decoder), covariance 0.01 I."""
+        z = np.zeros(self.nz)
+        for _ in range(5):
+            D, e, _ = self.decoder(z)
+            z = np.linalg.lstsq(D, -e, rcond=None)[0]
+        return Belief(z, 0.01 * np.eye(self.nz))
+
+    # ---------------------------------------------------------------- adaptation
+    def get_params(self) -> np.ndarray:
+        p, nz, ny = self.params, self.nz, self.ny
+        if self.adapt == "skip":
+            K = p["trans.K"]
+            return np.concatenate([K[:, :nz].ravel(), K[:, nz], p["obs.K"].ravel()])
+        return np.concatenate([p["trans.W3"][:nz].ravel(), p["trans.b3"][:nz],
+                               p["obs.W3"][:ny].ravel(), p["obs.b3"][:ny]])
+
+    def set_params(self, theta: np.ndarray) -> None:
+        theta = np.asarray(theta, float)
+        if theta.shape != (self._p,):
+            raise ValueError(f"theta must have shape ({self._p},), got {theta.shape}")
+        p, nz, ny, H = self.params, self.nz, self.ny, self.hidden
+        if self.adapt == "skip":
+            K = p["trans.K"].copy()
+            K[:, :nz] = theta[:nz * nz].reshape(nz, nz)
+            K[:, nz] = theta[nz * nz:nz * nz + nz]
+            p["trans.K"] = K
+            p["obs.K"] = theta[nz * nz + nz:].reshape(ny, nz).copy()
+        else:
+            W3f, b3f = p["trans.W3"].copy(), p["trans.b3"].copy()
+            W3f[:nz] = theta[:nz * H].reshape(nz, H)
+            b3f[:nz] = theta[nz * H:nz * (H + 1)]
+            off = nz * (H + 1)
+            W3o, b3o = p["obs.W3"].copy(), p["obs.b3"].copy()
+            W3o[:ny] = theta[off:off + ny * H].reshape(ny, H)
+            b3o[:ny] = theta[off + ny * H:off + ny * (H + 1)]
+            p["trans.W3"], p["trans.b3"], p["obs.W3"], p["obs.b3"] = W3f, b3f, W3o, b3o
+        self._build()
+
+    def param_blocks(self) -> dict[str, slice]:
+        return dict(self._blocks)
+
+    def adapt_config(self, base):
+        """The shared AdaptConfig works unchanged for 'skip' (same blocks and scale as the linear
+        model's theta); the 'head' subset has ~13x more numbers, so its prior is made stronger."""
+        from dataclasses import replace
+
+        if self.adapt == "skip":
+            return base
+        prior = dict(base.prior)
+        prior["A"] = prior.get("A", 1.0) * 10.0
+        prior["C"] = prior.get("C", 1.0) * 10.0
+        return replace(base, prior=prior)
+
+    def _dtheta(self, mu: np.ndarray, u: float, zp: np.ndarray, rf: dict, ro: dict):
+        """d zp / d theta (nz, p), d A / d theta (nz, nz, p), d o / d theta at fixed zp (ny, p) and
+        d C / d theta at fixed zp (ny, nz, p)."""
+        nz, ny, H, p = self.nz, self.ny, self.hidden, self._p
+        dzp = np.zeros((nz, p))
+        dA = np.zeros((nz, nz, p))
+        dod = np.zeros((ny, p))
+        dC = np.zeros((ny, nz, p))
+        if self.adapt == "skip":
+            for i in range(nz):
+                for j in range(nz):
+                    dzp[i, i * nz + j] = mu[j]
+                    dA[i, j, i * nz + j] = 1.0
+                dzp[i, nz * nz + i] = u
+            off = nz * nz + nz
+            for i in range(ny):
+                for j in range(nz):
+                    dod[i, off + i * nz + j] = zp[j]
+                    dC[i, j, off + i * nz + j] = 1.0
+        else:
+            h2f, Mf = rf["h2"][0], rf["M"][0][:, :nz]
+            h2o, Mo = ro["h2"][0], ro["M"][0]
+            for i in range(nz):
+                dzp[i, i * H:(i + 1) * H] = h2f
+                dzp[i, nz * H + i] = 1.0
+                dA[i, :, i * H:(i + 1) * H] = Mf.T
+            off = nz * (H + 1)
+            for i in range(ny):
+                dod[i, off + i * H:off + (i + 1) * H] = h2o
+                dod[i, off + ny * H + i] = 1.0
+                dC[i, :, off + i * H:off + (i + 1) * H] = Mo.T
+        return dzp, dA, dod, dC
+
+    def pred_loglik_grad(self, belief: Belief, u: float, y: np.ndarray, t: int) -> GradInfo:
+        """Exact gradient of the EKF one-step predictive log N(y; h(zp), C Pp C^T + R(zp)), where
+        zp = f(mu, u), Pp = A P A^T + Q(mu, u), A = df/dz(mu), C = dh/dz(zp), in theta.
+
+        With e = y - h(zp), g = S^-1 e, W = (g g^T - S^-1)/2:
+            d log p = g^T do + tr(W dS),   do = do|zp + C dzp,
+            dS = dC Pp C^T + C Pp dC^T + C (dA P A^T + A P dA^T) C^T + diag(R * dlv_o),
+        using that C and the masks are locally constant in zp (ReLU). jac = do (ny, p).
+        """
+        mu, P = belief.mean, belief.cov
+        nz = self.nz
+        a = np.empty((1, nz + 1))
+        a[0, :nz] = mu
+        a[0, nz] = u
+        rf = self.f.eval(a)
+        A = rf["Jm"][0][:, :nz]
+        zp = rf["mean"][0]
+        Pp = A @ P @ A.T + np.diag(rf["var"][0])
+        Pp = 0.5 * (Pp + Pp.T)
+        ro = self.o.eval(zp[None])
+        C = ro["Jm"][0]
+        r = ro["var"][0]
+        S = C @ Pp @ C.T + np.diag(r)
+        S = 0.5 * (S + S.T)
+        e = y - ro["mean"][0]
+        logp, g, Sinv = _logpdf_terms(e, S)
+        W = 0.5 * (np.outer(g, g) - Sinv)
+        dzp, dA, dod, dC = self._dtheta(mu, u, zp, rf, ro)
+        do = dod + C @ dzp
+        dR = r[:, None] * (ro["Jlv"][0] @ dzp)                   # (ny, p)
+        G = C.T @ W @ C
+        grad = g @ do + np.diag(W) @ dR
+        grad += 2.0 * np.einsum("ack,ca->k", dA, P @ A.T @ G)
+        grad += 2.0 * np.einsum("iak,ai->k", dC, Pp @ C.T @ W)
+        return GradInfo(float(logp), grad, do, S, e)
+
+
+# ---------------------------------------------------------------------------------- checkpoints
+def save_checkpoint(path: str | os.PathLike, params: dict[str, np.ndarray], meta: dict) -> None:
+    """Atomic write of an .npz holding the float64 weights and a JSON `__meta__` string."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp.npz")
+    arrays = {k: np.asarray(v, dtype=np.float64) for k, v in params.items()}
+    np.savez_compressed(tmp, __meta__=np.array(json.dumps({"format": FORMAT, **meta})), **arrays)
+    os.replace(tmp, path)
+
+
+def load_checkpoint(path: str | os.PathLike) -> tuple[dict[str, np.ndarray], dict]:
+    with np.load(path, allow_pickle=False) as z:
+        meta = json.loads(str(z["__meta__"]))
+        params = {k: z[k].copy() for k in z.files if k != "__meta__"}
+    if meta.get("format") != FORMAT:
+        raise ValueError(f"{path}: not a {FORMAT} checkpoint (format {meta.get('format')!r})")
+    for h in ("trans", "obs", "dec"):
+        for k in ("W1", "b1", "W2", "b2", "W3", "b3", "K"):
+            if f"{h}.{k}" not in params:
+                raise ValueError(f"{path}: missing array {h}.{k}")
+    return params, meta
+
+
+def model_from_checkpoint(path: str | os.PathLike, adapt: str = "skip") -> DeepModel:
+    params, meta = load_checkpoint(path)
+    return DeepModel(params, meta, adapt=adapt)
+
+
+# ----------------------------------------------------------------------------------- pre-training
+def cache_dir() -> Path:
+    env = os.environ.get("CFDASH_CACHE")
+    return Path(env) if env else Path.home() / ".cache" / "cfdash"
+
+
+def _cache_path(key: list[float], cfg: TrainConfig) -> Path:
+    h = hashlib.sha1(json.dumps([key, asdict(cfg), FORMAT]).encode()).hexdigest()[:16]
+    return cache_dir() / f"deep-{h}.npz"
+
+
+@lru_cache(maxsize=16)
+def _load_for(key: tuple[float, ...], scenario_json: str) -> tuple[dict[str, np.ndarray], dict]:
+    from ..scenario import parse_scenario
+
+    if ASSET.exists():
+        params, meta = load_checkpoint(ASSET)
+        if np.allclose(meta.get("plant_key", []), key, rtol=0, atol=1e-12) \
+                and len(meta["plant_key"]) == len(key):
+            return params, meta
+    cfg = TrainConfig()
+    path = _cache_path(list(key), cfg)
+    if path.exists():
+        return load_checkpoint(path)
+    print(f"cfdash: no deep checkpoint for this base plant; training one (cached at {path})",
+          file=sys.stderr)
+    params, meta = train_deep(parse_scenario(json.loads(scenario_json)), cfg, progress=True)
+    save_checkpoint(path, params, meta)
+    return params, meta
+
+
+def pretrained_deep(scenario: Scenario, adapt: str = "skip") -> DeepModel:
+    """The deep SSSM for a scenario's base plant: the shipped checkpoint for the default plant,
+    otherwise trained on first use and cached under $CFDASH_CACHE or ~/.cache/cfdash. A fresh model
+    (own parameters) on each call, because adaptation mutates it."""
+    d = scenario.to_dict()
+    d["shifts"] = []  # the model never sees data from after a shift
+    params, meta = _load_for(tuple(plant_key(scenario)), json.dumps(d))
+    return DeepModel(params, meta, adapt=adapt)
+
+
+# ------------------------------------------------------------------------------------ calibration
+def one_step_calibration(model: LatentModel, x: np.ndarray, y: np.ndarray, u: np.ndarray) -> dict:
+    """Run the EKF open loop along (y, u) and score the one-step predictive N(o_mean, o_cov) of y[t].
+
+    coverage_95: fraction of components with |e_i| <= 1.96 sqrt(S_ii); coverage_95_joint: fraction
+    with e^T S^-1 e <= chi2_2(0.95) = 5.991; rmse: of y[t] - o_mean; nll: mean -log p; x_rmse: of the
+    filtered physical estimate against the true x.
+    """
+    b = model.initial_belief()
+    C, dd = model.observation(b.mean, 0)
+    b = update(model, _pred0(model, b, C, dd), y[0])
+    hits = joint = 0
+    se, nll, xe = [], [], []
+    T = len(u)
+    for t in range(1, T + 1):
+        pr = predict(model, b, float(u[t - 1]), t - 1)
+        e = y[t] - pr.o_mean
+        sd = np.sqrt(np.diag(pr.o_cov))
+        hits += int(np.sum(np.abs(e) <= 1.959964 * sd))
+        lp, _, maha = gauss_logpdf(e, pr.o_cov)
+        joint += int(maha <= 5.991465)
+        se.append(e * e)
+        nll.append(-lp)
+        b = update(model, pr, y[t])
+        D, e0, _ = model.decoder(b.mean)
+        xe.append((D @ b.mean + e0 - x[t]) ** 2)
+    return {"coverage_95": hits / (2.0 * T), "coverage_95_joint": joint / T,
+            "rmse": float(np.sqrt(np.mean(se))), "rmse_per_output": np.sqrt(np.mean(se, axis=0)).tolist(),
+            "nll": float(np.mean(nll)), "x_rmse": float(np.sqrt(np.mean(xe))), "steps": T}
+
+
+def _pred0(model, b, C, d):
+    from .base import Predictive
+
+    S = C @ b.cov @ C.T + model.obs_cov()
+    return Predictive(b.mean, b.cov, C @ b.mean + d, 0.5 * (S + S.T), C)
+
+
+# -------------------------------------------------------------------------------- SVI training
+def simulate_exciting(scenario: Scenario, steps: int, seed: int, u_frac: float):
+    """The base plant (no shifts) under a random multi-level input, levels uniform in +-u_frac u_max
+    held 1-20 steps (the generator of linear.simulate_nominal, with the amplitude owned here so the
+    shipped checkpoint does not move when the linear family retunes its own data)."""
+    from .linear import TrainingData
+
+    rng = np.random.default_rng(seed)
+    A, B, C = scenario.A, scenario.B, scenario.C
+    x = np.zeros(2)
+    xs, ys, us = [x.copy()], [], []
+    u, hold = 0.0, 0
+    for _ in range(steps):
+        if hold <= 0:
+            u = rng.uniform(-u_frac, u_frac) * scenario.u_max
+            hold = int(rng.integers(1, 21))
+        hold -= 1
+        ys.append(C @ x + scenario.sigma_v * rng.standard_normal(2))
+        us.append(u)
+        x = A @ x + B[:, 0] * u + np.array([scenario.rho * np.tanh(x[0]), 0.0]) \
+            + scenario.sigma_w * rng.standard_normal(2)
+        xs.append(x.copy())
+    ys.append(C @ x + scenario.sigma_v * rng.standard_normal(2))
+    return TrainingData(np.array(xs), np.array(ys), np.array(us))
+
+
+def _windows(datas, W: int, stride: int):
+    O, X, U = [], [], []
+    for d in datas:
+        T = len(d.u)
+        for s in range(0, T + 1 - W, stride):
+            O.append(d.y[s:s + W])
+            X.append(d.x[s:s + W])
+            U.append(d.u[s:s + W - 1])
+    return np.array(O), np.array(X), np.array(U)
+
+
+def train_deep(scenario: Scenario, cfg: TrainConfig = TrainConfig(), progress: bool = True,
+               history: list | None = None) -> tuple[dict[str, np.ndarray], dict]:
+    """SVI on the scenario's nominal regime; returns (params, meta) ready for `save_checkpoint`.
+
+    Data: cfg.n_traj trajectories of `simulate_nominal` (seeds 1000 seed + i), cut into windows;
+    held out: one more trajectory (seed 1000 seed + 999) for the ELBO and calibration figures.
+    Deterministic for a given seed (torch and numpy seeded, one thread, float64).
+    """
+    import torch
+
+    from .linear import fit_linear
+
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        return _train(torch, scenario, cfg, progress, history, fit_linear)
+    finally:
+        torch.set_num_threads(threads)
+
+
+def _train(torch, scenario, cfg, progress, history, fit_linear):
+    import time
+
+    from tqdm import tqdm
+
+    nn = torch.nn
+    dt = torch.float64
+    g = torch.Generator().manual_seed(cfg.seed)
+    rng = np.random.default_rng(cfg.seed)
+    datas = [simulate_exciting(scenario, cfg.traj_steps, 1000 * cfg.seed + i, cfg.u_frac) for i in range(cfg.n_traj)]
+    held = simulate_exciting(scenario, min(cfg.traj_steps, 2000), 1000 * cfg.seed + 999, cfg.u_frac)
+    lin = fit_linear(datas[0])
+    nz, ny, nx, H = cfg.nz, 2, 2, cfg.hidden
+
+    def lin_init(m: nn.Linear) -> None:
+        bound = 1.0 / math.sqrt(m.in_features)
+        with torch.no_grad():
+            m.weight.copy_((torch.rand(m.weight.shape, generator=g, dtype=dt) * 2 - 1) * bound)
+            m.bias.copy_((torch.rand(m.bias.shape, generator=g, dtype=dt) * 2 - 1) * bound)
+
+    class Head(nn.Module):
+        def __init__(self, din: int, dm: int, K0: np.ndarray, lv0: np.ndarray):
+            super().__init__()
+            self.l1, self.l2, self.l3 = nn.Linear(din, H, dtype=dt), nn.Linear(H, H, dtype=dt), \
+                nn.Linear(H, 2 * dm, dtype=dt)
+            for m in (self.l1, self.l2, self.l3):
+                lin_init(m)
+            with torch.no_grad():
+                self.l3.weight.mul_(0.01)   # the MLP starts as a small correction to the skip
+                self.l3.bias.zero_()
+                self.l3.bias[dm:] = torch.as_tensor(lv0, dtype=dt)
+            self.K = nn.Parameter(torch.as_tensor(K0, dtype=dt).clone())
+            self.dm = dm
+
+        def forward(self, a):
+            out = self.l3(torch.relu(self.l2(torch.relu(self.l1(a)))))
+            return a @ self.K.T + out[..., :self.dm], torch.clamp(out[..., self.dm:], LV_MIN, LV_MAX)
+
+    # z starts as the physical coordinates: skips from the least-squares fit (padded if nz > 2)
+    Az = np.eye(nz) * 0.9
+    Bz = np.zeros((nz, 1))
+    Cz = np.zeros((ny, nz))
+    Dz = np.zeros((nx, nz))
+    k = min(nz, 2)
+    Az[:k, :k] = lin.A[:k, :k]
+    Bz[:k] = lin.B[:k]
+    Cz[:, :k] = lin.C[:, :k]
+    Dz[:k, :k] = np.eye(k)
+    Cinv = np.linalg.pinv(Cz)
+    Kq = np.hstack([0.3 * Az, 0.3 * Bz, 0.7 * Cinv])
+    lvq = np.log(np.full(nz, 1e-4))
+    trans = Head(nz + 1, nz, np.hstack([Az, Bz]), np.log(np.full(nz, max(np.mean(np.diag(lin.Q)), 1e-6))))
+    obs = Head(nz, ny, Cz, np.log(np.maximum(np.diag(lin.R), 1e-6)))
+    dec = Head(nz, nx, Dz, np.log(np.full(nx, 1e-4)))
+    enc = Head(nz + 1 + ny, nz, Kq, lvq)
+    enc0_K = nn.Parameter(torch.as_tensor(Cinv, dtype=dt).clone())
+    enc0_lv = nn.Parameter(torch.as_tensor(np.log(np.full(nz, 1e-3)), dtype=dt))
+    heads = {"trans": trans, "obs": obs, "dec": dec, "enc": enc}
+    params = [p for h in heads.values() for p in h.parameters()] + [enc0_K, enc0_lv]
+
+    O, X, U = (torch.as_tensor(a, dtype=dt) for a in _windows(datas, cfg.window, cfg.stride))
+    Oh, Xh, Uh = (torch.as_tensor(a, dtype=dt) for a in _windows([held], cfg.window, cfg.window))
+    nwin = O.shape[0]
+    iters_per_epoch = max(1, nwin // cfg.batch)
+    total = cfg.epochs * iters_per_epoch
+    opt = torch.optim.Adam(params, lr=cfg.lr)
+    sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=total, eta_min=cfg.lr_final)
+
+    def gll(v, m, lv):
+        return -0.5 * (((v - m) ** 2) / torch.exp(lv) + lv + math.log(2 * math.pi)).sum(-1)
+
+    def kl(mq, lvq, mp, lvp):
+        return 0.5 * (lvp - lvq + (torch.exp(lvq) + (mq - mp) ** 2) / torch.exp(lvp) - 1.0).sum(-1)
+
+    def elbo(Ob, Xb, Ub, beta, gen):
+        """Per-step ELBO averaged over batch and time; (elbo, recon, kl)."""
+        B, W, _ = Ob.shape
+        eps = torch.randn((B, W, nz), generator=gen, dtype=dt)
+        mq = Ob[:, 0] @ enc0_K.T
+        lvq0 = enc0_lv.expand(B, nz)
+        z = mq + torch.exp(0.5 * lvq0) * eps[:, 0]
+        kls = [kl(mq, lvq0, torch.zeros_like(mq), torch.zeros_like(mq))]
+        zs = [z]
+        for t in range(1, W):
+            a = torch.cat([z, Ub[:, t - 1:t]], dim=-1)
+            mp, lvp = trans(a)
+            mq, lvq_t = enc(torch.cat([a, Ob[:, t]], dim=-1))
+            z = mq + torch.exp(0.5 * lvq_t) * eps[:, t]
+            kls.append(kl(mq, lvq_t, mp, lvp))
+            zs.append(z)
+        Z = torch.stack(zs, dim=1)
+        mo, lvo = obs(Z)
+        md, lvd = dec(Z)
+        rec = gll(Ob, mo, lvo) + gll(Xb, md, lvd)
+        K = torch.stack(kls, dim=1)
+        return (rec - beta * K).mean(), rec.mean(), K.mean()
+
+    def held_elbo() -> float:
+        with torch.no_grad():
+            return float(elbo(Oh, Xh, Uh, 1.0, torch.Generator().manual_seed(7))[0])
+
+    hist = history if history is not None else []
+    t0 = time.time()
+    e0 = held_elbo()
+    hist.append({"epoch": 0, "elbo_train": None, "elbo_heldout": e0})
+    bar = tqdm(total=total, desc="train deep SSSM", file=sys.stderr, disable=not progress, leave=False)
+    it = 0
+    for ep in range(1, cfg.epochs + 1):
+        perm = rng.permutation(nwin)
+        acc = 0.0
+        for b in range(iters_per_epoch):
+            idx = torch.as_tensor(perm[b * cfg.batch:(b + 1) * cfg.batch])
+            frac = it / max(1, total * cfg.kl_anneal) if cfg.kl_anneal > 0 else 1.0
+            beta = min(1.0, cfg.kl_start + (1.0 - cfg.kl_start) * frac)
+            opt.zero_grad()
+            loss_elbo, _, _ = elbo(O[idx], X[idx], U[idx], beta, g)
+            (-loss_elbo).backward()
+            torch.nn.utils.clip_grad_norm_(params, 100.0)
+            opt.step()
+            sched.step()
+            acc += float(loss_elbo.detach())
+            it += 1
+            bar.update(1)
+        eh = held_elbo()
+        hist.append({"epoch": ep, "elbo_train": acc / iters_per_epoch, "elbo_heldout": eh})
+        bar.set_postfix(elbo=f"{acc / iters_per_epoch:.3f}", heldout=f"{eh:.3f}")
+    bar.close()
+    out: dict[str, np.ndarray] = {}
+    for name, h in heads.items():
+        out[f"{name}.W1"] = h.l1.weight.detach().numpy().copy()
+        out[f"{name}.b1"] = h.l1.bias.detach().numpy().copy()
+        out[f"{name}.W2"] = h.l2.weight.detach().numpy().copy()
+        out[f"{name}.b2"] = h.l2.bias.detach().numpy().copy()
+        out[f"{name}.W3"] = h.l3.weight.detach().numpy().copy()
+        out[f"{name}.b3"] = h.l3.bias.detach().numpy().copy()
+        out[f"{name}.K"] = h.K.detach().numpy().copy()
+    out["enc0.K"] = enc0_K.detach().numpy().copy()
+    out["enc0.lv"] = enc0_lv.detach().numpy().copy()
+    meta = {"nz": nz, "hidden": H, "plant_key": plant_key(scenario), "train": asdict(cfg),
+            "train_seconds": round(time.time() - t0, 1), "elbo_heldout_initial": e0,
+            "elbo_heldout_final": hist[-1]["elbo_heldout"], "history": hist}
+    model = DeepModel(out, meta)
+    meta["calibration"] = {"deep": one_step_calibration(model, held.x, held.y, held.u),
+                           "linear": one_step_calibration(lin, held.x, held.y, held.u)}
+    return out, meta
