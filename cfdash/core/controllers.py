@@ -22,7 +22,7 @@ from typing import Callable
 
 import numpy as np
 
-from .adaptation import AdaptConfig, Adapter, SurpriseMonitor, SurpriseStats
+from .adaptation import AdaptConfig, Adapter, HypothesisBank, HypothesisConfig, SurpriseMonitor, SurpriseStats
 from .bmpc import BMPC, MPCConfig
 from .models.base import Belief, LatentModel, Predictive, gauss_logpdf, predict, update
 from .plant import Plant
@@ -39,10 +39,12 @@ class ControllerSpec:
     oracle: bool = False
     adapt: AdaptConfig | None = None
     tighten: TighteningConfig | None = None
+    hypotheses: HypothesisConfig | None = None
 
 
 CF_ADAPT = AdaptConfig()
 CF_TIGHT = TighteningConfig()
+CF_HYP = HypothesisConfig()
 
 CONTROLLERS: dict[str, ControllerSpec] = {
     "oracle": ControllerSpec("oracle", "True current matrices and noise, same filter and BMPC, no adaptation.",
@@ -53,11 +55,12 @@ CONTROLLERS: dict[str, ControllerSpec] = {
     "fixed": ControllerSpec("fixed", "Fixed pre-trained model with uncertainty- and surprise-aware tightening.",
                             tighten=CF_TIGHT),
     "cf": ControllerSpec("cf", "CF: surprise-driven rate-limited adaptation + uncertainty/surprise tightening.",
-                         adapt=CF_ADAPT, tighten=CF_TIGHT),
+                         adapt=CF_ADAPT, tighten=CF_TIGHT, hypotheses=CF_HYP),
     "cf-no-ratelimit": ControllerSpec("cf-no-ratelimit", "Ablation: cf without the CFI rate limit.",
-                                      adapt=replace(CF_ADAPT, rate_limit=False), tighten=CF_TIGHT),
+                                      adapt=replace(CF_ADAPT, rate_limit=False), tighten=CF_TIGHT,
+                                      hypotheses=CF_HYP),
     "cf-no-tightening": ControllerSpec("cf-no-tightening", "Ablation: cf without any constraint tightening.",
-                                       adapt=CF_ADAPT),
+                                       adapt=CF_ADAPT, hypotheses=CF_HYP),
 }
 
 
@@ -118,6 +121,8 @@ class Controller:
         if acfg is not None and hasattr(model, "adapt_config"):
             acfg = model.adapt_config(acfg)  # a model family may rescale epsilon / the prior for its theta
         self.adapter = Adapter(model, acfg) if (acfg and model.adaptive) else None
+        self.bank = HypothesisBank(model, spec.hypotheses) if (self.adapter and spec.hypotheses) else None
+        self.hypothesis = "none" if self.bank else None
         self.belief: Belief | None = None
         self.u_prev = 0.0
         self.N = self.mpc_cfg.horizon
@@ -145,9 +150,17 @@ class Controller:
         t1 = time.perf_counter()
         alpha = eta = cfi = drift = 0.0
         if self.adapter is not None and self.belief is not None:
-            a = self.adapter.step(m, self.belief, self.u_prev, y, t - 1, s)
+            active = None
+            if self.bank is not None:
+                if s.smoothed > self.adapter.cfg.event_threshold:
+                    self.adapter.t_event = t - 1
+                self.hypothesis = self.bank.observe(y, self.u_prev, t, self.adapter.t_event)
+                active = self.bank.active()
+            a = self.adapter.step(m, self.belief, self.u_prev, y, t - 1, s, active)
             alpha, eta, cfi, drift = a.alpha, a.eta, a.cfi, a.drift
             pred = predict(m, self.belief, self.u_prev, t - 1)   # re-predict under theta[t+1]
+        elif self.bank is not None:
+            self.bank.observe(y, self.u_prev, t)
         t2 = time.perf_counter()
         self.belief = update(m, pred, y)
         b = self.belief

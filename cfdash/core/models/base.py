@@ -48,6 +48,7 @@ class GradInfo:
     grad: np.ndarray
     jac: np.ndarray
     o_cov: np.ndarray
+    innov: np.ndarray  # o - predicted mean
 
 
 class LatentModel(ABC):

@@ -497,14 +497,14 @@ def simulate_exciting(scenario: Scenario, steps: int, seed: int, u_frac: float):
 
 
 def _windows(datas, W: int, stride: int):
-    O, X, U = [], [], []
+    Ow, Xw, Uw = [], [], []
     for d in datas:
         T = len(d.u)
         for s in range(0, T + 1 - W, stride):
-            O.append(d.y[s:s + W])
-            X.append(d.x[s:s + W])
-            U.append(d.u[s:s + W - 1])
-    return np.array(O), np.array(X), np.array(U)
+            Ow.append(d.y[s:s + W])
+            Xw.append(d.x[s:s + W])
+            Uw.append(d.u[s:s + W - 1])
+    return np.array(Ow), np.array(Xw), np.array(Uw)
 
 
 def train_deep(scenario: Scenario, cfg: TrainConfig = TrainConfig(), progress: bool = True,
@@ -587,9 +587,9 @@ def _train(torch, scenario, cfg, progress, history, fit_linear):
     heads = {"trans": trans, "obs": obs, "dec": dec, "enc": enc}
     params = [p for h in heads.values() for p in h.parameters()] + [enc0_K, enc0_lv]
 
-    O, X, U = (torch.as_tensor(a, dtype=dt) for a in _windows(datas, cfg.window, cfg.stride))
+    Ot, Xt, Ut = (torch.as_tensor(a, dtype=dt) for a in _windows(datas, cfg.window, cfg.stride))
     Oh, Xh, Uh = (torch.as_tensor(a, dtype=dt) for a in _windows([held], cfg.window, cfg.window))
-    nwin = O.shape[0]
+    nwin = Ot.shape[0]
     iters_per_epoch = max(1, nwin // cfg.batch)
     total = cfg.epochs * iters_per_epoch
     opt = torch.optim.Adam(params, lr=cfg.lr)
@@ -642,7 +642,7 @@ def _train(torch, scenario, cfg, progress, history, fit_linear):
             frac = it / max(1, total * cfg.kl_anneal) if cfg.kl_anneal > 0 else 1.0
             beta = min(1.0, cfg.kl_start + (1.0 - cfg.kl_start) * frac)
             opt.zero_grad()
-            loss_elbo, _, _ = elbo(O[idx], X[idx], U[idx], beta, g)
+            loss_elbo, _, _ = elbo(Ot[idx], Xt[idx], Ut[idx], beta, g)
             (-loss_elbo).backward()
             torch.nn.utils.clip_grad_norm_(params, 100.0)
             opt.step()

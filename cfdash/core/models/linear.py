@@ -91,7 +91,7 @@ class LinearModel(LatentModel):
                 jac[:, 2 * i + j] = C[:, i] * mu[j]   # dA_ij
                 jac[i, 6 + 2 * i + j] = zp[j]         # dC_ij
             jac[:, 4 + i] = C[:, i] * u               # dB_i
-        return GradInfo(logp, grad, jac, S)
+        return GradInfo(logp, grad, jac, S, e)
 
 
 @dataclass(frozen=True)
@@ -116,7 +116,7 @@ def simulate_nominal(scenario: Scenario, steps: int = 4000, seed: int = 12345) -
     u, hold = 0.0, 0
     for _ in range(steps):
         if hold <= 0:
-            u = rng.uniform(-0.9, 0.9) * scenario.u_max
+            u = rng.uniform(-0.5, 0.5) * scenario.u_max
             hold = int(rng.integers(1, 21))
         hold -= 1
         ys.append(C @ x + scenario.sigma_v * rng.standard_normal(2))
