@@ -1,0 +1,138 @@
+"""Per-run telemetry: an append-only JSONL file, a bounded in-memory ring, a sparse offset index.
+
+Memory stays bounded however long a run is: the ring holds the last `ring` encoded records, the
+index one file offset every `index_every` records (8 bytes per 64 steps, 12 KB for 10^5 steps).
+A page `read(since, limit)` comes from the ring when it can, otherwise from the file: seek to the
+indexed offset at or before `since`, skip at most `index_every - 1` lines, read `limit` lines.
+
+Records are numbered by arrival (0, 1, ...); for a run this is its step `t`. Each record is encoded
+once, to strict JSON (non-finite floats become null), and the same string is what the HTTP API
+and the SSE stream send. One writer thread calls `append`; any thread may call `read`.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import threading
+import time
+from array import array
+from collections import deque
+from typing import Any
+
+
+def _finite(v: Any) -> Any:
+    if isinstance(v, float):
+        return v if math.isfinite(v) else None
+    if isinstance(v, dict):
+        return {k: _finite(x) for k, x in v.items()}
+    if isinstance(v, (list, tuple)):
+        return [_finite(x) for x in v]
+    return v
+
+
+def encode(record: Any) -> str:
+    """Strict, compact JSON; NaN and inf (which JSON cannot carry) become null."""
+    try:
+        return json.dumps(record, separators=(",", ":"), allow_nan=False)
+    except ValueError:
+        return json.dumps(_finite(record), separators=(",", ":"), allow_nan=False)
+
+
+class TelemetryStore:
+    """Append-only JSONL telemetry of one run with bounded memory.
+
+    Args:
+        path: the JSONL file (created or truncated).
+        ring: how many of the newest encoded records stay in memory.
+        index_every: one file offset is kept every this many records.
+        flush_sec: the file buffer is flushed at least this often, so a killed process loses at
+            most about this much (and a reader of the file sees complete lines only).
+    """
+
+    def __init__(self, path: str, ring: int = 1024, index_every: int = 64, flush_sec: float = 0.2):
+        if ring < 1 or index_every < 1:
+            raise ValueError(f"ring and index_every must be >= 1, got {ring}, {index_every}")
+        self.path = path
+        self.index_every = index_every
+        self.flush_sec = flush_sec
+        self._f = open(path, "wb")  # noqa: SIM115 - lives as long as the run
+        self._ring: deque[str] = deque(maxlen=ring)
+        self._index = array("q")
+        self._count = 0
+        self._pos = 0
+        self._flushed_count = 0
+        self._last_flush = time.monotonic()
+        self._lock = threading.Lock()
+        self._closed = False
+
+    def __len__(self) -> int:
+        return self._count
+
+    def append(self, record: dict) -> str:
+        """Encode, keep in the ring, write to the file; returns the encoded JSON (no newline)."""
+        line = encode(record)
+        data = line.encode() + b"\n"
+        with self._lock:
+            if self._closed:
+                return line
+            if self._count % self.index_every == 0:
+                self._index.append(self._pos)
+            self._f.write(data)
+            self._pos += len(data)
+            self._ring.append(line)
+            self._count += 1
+            if time.monotonic() - self._last_flush >= self.flush_sec:
+                self._flush_locked()
+        return line
+
+    def _flush_locked(self) -> None:
+        if not self._closed:
+            self._f.flush()
+        self._flushed_count = self._count
+        self._last_flush = time.monotonic()
+
+    def read(self, since: int = 0, limit: int = 1000) -> list[str]:
+        """Encoded records number since .. since + limit - 1 (fewer at the end)."""
+        since = max(0, int(since))
+        limit = max(0, int(limit))
+        with self._lock:
+            count = self._count
+            end = min(count, since + limit)
+            if since >= end:
+                return []
+            ring_start = count - len(self._ring)
+            if since >= ring_start:
+                ring = self._ring
+                return [ring[i - ring_start] for i in range(since, end)]
+            if self._flushed_count < end:
+                self._flush_locked()
+            blk = since // self.index_every
+            offset = self._index[blk]
+        out: list[str] = []
+        with open(self.path, "rb") as f:
+            f.seek(offset)
+            n = blk * self.index_every
+            for raw in f:
+                if n >= end:
+                    break
+                if n >= since:
+                    out.append(raw.decode().rstrip("\n"))
+                n += 1
+        return out
+
+    def close(self) -> None:
+        """Flush and close the file; reads keep working from the file. Idempotent."""
+        with self._lock:
+            if self._closed:
+                return
+            self._f.flush()
+            try:
+                os.fsync(self._f.fileno())
+            except OSError:
+                pass
+            self._f.close()
+            self._flushed_count = self._count
+            self._closed = True
+            self._ring.clear()

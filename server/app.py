@@ -1,0 +1,217 @@
+"""The FastAPI app: `create_app(settings)`; the run manager lives at `app.state.manager`.
+
+Lifespan: create the manager; start the demo run (unless `settings.demo` is false); start the
+Viser panel if `server.panel` exists (a failure is logged, the service goes on); optionally start
+the Rerun web viewer bound to 127.0.0.1. On shutdown (SIGTERM included: uvicorn turns it into a
+lifespan shutdown) every run is stopped and its files closed with their footers.
+
+Errors are mapped once, here: unknown run 404, state conflict 409, run limit 429, bad input 422
+with a message naming the field (`{"detail": "<field>: <message>", "field": "<field>"}`); a
+request validation error never echoes the input (a NaN in it could not be encoded).
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import shutil
+import subprocess
+import sys
+from contextlib import asynccontextmanager
+from pathlib import Path
+
+from fastapi import FastAPI, Request
+from fastapi.exceptions import RequestValidationError
+from fastapi.responses import FileResponse, HTMLResponse, JSONResponse
+from fastapi.staticfiles import StaticFiles
+from starlette.exceptions import HTTPException as StarletteHTTPException
+
+from cfdash.core.scenario import A1, A2, ScenarioError
+
+from .manager import ConflictError, RunLimitError, RunManager, UnknownRun
+from .routes import controllers, health, runs, scenarios
+from .settings import Settings
+
+log = logging.getLogger("cfdash.server")
+
+FALLBACK_PAGE = """<!doctype html><html><head><meta charset="utf-8"><title>cfdash</title></head>
+<body><h1>cfdash service</h1><p>The control page (static/index.html) is not installed.</p>
+<p>API: <a href="/docs">/docs</a>, <a href="/runs">/runs</a>, <a href="/health">/health</a>.</p></body></html>"""
+
+
+def find_static_dir() -> Path | None:
+    """static/ next to server/ (a checkout or editable install), else the wheel's copy under
+    `<prefix>/share/cfdash/static`; CFDASH_STATIC_DIR overrides both."""
+    cands = []
+    if os.environ.get("CFDASH_STATIC_DIR"):
+        cands.append(Path(os.environ["CFDASH_STATIC_DIR"]))
+    cands.append(Path(__file__).resolve().parent.parent / "static")
+    cands += [Path(p) / "share" / "cfdash" / "static" for p in (sys.prefix, sys.base_prefix)]
+    for c in cands:
+        if (c / "index.html").is_file():
+            return c
+    for c in cands:
+        if c.is_dir():
+            return c
+    return None
+
+
+def demo_spec(settings: Settings) -> tuple[dict, tuple[int, list[dict]]]:
+    """The demo: abrupt scenario, cf, ~20 Hz, until stopped; after the scenario's own shift to A2 at
+    t=300, A flips back to A1 and to A2 again every `demo_shift_period` steps."""
+    spec = {"scenario": "abrupt", "controller": "cf", "model": "linear", "seed": 0, "steps": None,
+            "rate_hz": settings.demo_rate_hz}
+    cycle = [{"target": "A", "to": [list(r) for r in A1], "profile": "step"},
+             {"target": "A", "to": [list(r) for r in A2], "profile": "step"}]
+    return spec, (settings.demo_shift_period, cycle)
+
+
+def _error(status: int, detail: str, field: str | None = None) -> JSONResponse:
+    return JSONResponse({"detail": detail, "field": field}, status_code=status)
+
+
+def _field_of(msg: str) -> str | None:
+    head = msg.split(":", 1)[0]
+    return head if head and " " not in head and len(head) < 120 else None
+
+
+def _loc(loc: tuple) -> str:
+    parts = [str(p) for p in loc if p not in ("body", "query", "path", "header")]
+    out = ""
+    for p in parts:
+        out += f"[{p}]" if p.isdigit() else (f".{p}" if out else p)
+    return out or ".".join(str(p) for p in loc)
+
+
+def install_error_handlers(app: FastAPI) -> None:
+    @app.exception_handler(RequestValidationError)
+    async def _validation(request: Request, exc: RequestValidationError) -> JSONResponse:
+        errs = []
+        for e in exc.errors():
+            field = _loc(tuple(e.get("loc", ())))
+            msg = str(e.get("msg", "invalid"))
+            if e.get("type") == "json_invalid":
+                field, msg = "body", "is not valid JSON"
+            errs.append({"field": field, "message": msg, "type": str(e.get("type", ""))})
+        first = errs[0] if errs else {"field": "body", "message": "invalid"}
+        return JSONResponse({"detail": f"{first['field']}: {first['message']}", "field": first["field"],
+                             "errors": errs}, status_code=422)
+
+    @app.exception_handler(UnknownRun)
+    async def _unknown(request: Request, exc: UnknownRun) -> JSONResponse:
+        return _error(404, f"run_id: {exc}", "run_id")
+
+    @app.exception_handler(RunLimitError)
+    async def _limit(request: Request, exc: RunLimitError) -> JSONResponse:
+        return _error(429, str(exc))
+
+    @app.exception_handler(ConflictError)
+    async def _conflict(request: Request, exc: ConflictError) -> JSONResponse:
+        return _error(409, str(exc))
+
+    @app.exception_handler(ScenarioError)
+    async def _scenario(request: Request, exc: ScenarioError) -> JSONResponse:
+        return _error(422, str(exc), exc.field)
+
+    @app.exception_handler(ValueError)
+    async def _value(request: Request, exc: ValueError) -> JSONResponse:
+        return _error(422, str(exc), _field_of(str(exc)))
+
+    @app.exception_handler(StarletteHTTPException)
+    async def _http(request: Request, exc: StarletteHTTPException) -> JSONResponse:
+        d = str(exc.detail)
+        return JSONResponse({"detail": d, "field": _field_of(d)}, status_code=exc.status_code,
+                            headers=getattr(exc, "headers", None))
+
+
+def _start_rerun_web(settings: Settings) -> tuple[subprocess.Popen | None, str | None]:
+    """The Rerun web viewer, bound to 127.0.0.1, as a `rerun` child process (the SDK's own
+    `serve_web_viewer` binds every interface). Runs stream to it from their live gRPC ports."""
+    if settings.rerun_web_port is None:
+        return None, None
+    exe = shutil.which("rerun") or str(Path(sys.executable).parent / "rerun")
+    proxy = f"rerun+http://127.0.0.1:{settings.rerun_grpc_port}/proxy"
+    try:
+        p = subprocess.Popen([exe, "--serve-web", "--bind", "127.0.0.1", "--web-viewer-port",
+                              str(settings.rerun_web_port), proxy],
+                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
+    except OSError as e:
+        log.error("rerun web viewer: could not start %s: %s", exe, e)
+        return None, None
+    from urllib.parse import quote
+
+    url = f"http://127.0.0.1:{settings.rerun_web_port}/?url={quote(proxy, safe='')}"
+    log.info("rerun web viewer: %s", url)
+    return p, url
+
+
+def create_app(settings: Settings | None = None) -> FastAPI:
+    """The service. `settings` default: `Settings.from_env(demo=False)` (tests and embedding)."""
+    settings = settings or Settings.from_env(demo=False)
+
+    @asynccontextmanager
+    async def lifespan(app: FastAPI):
+        manager = RunManager(settings.data_dir, max_runs=settings.max_runs, record=settings.record,
+                             rerun_grpc_port=settings.rerun_grpc_port)
+        app.state.manager = manager
+        app.state.panel_port = None
+        app.state.rerun_web_url = None
+        panel = web = None
+        try:
+            if settings.demo:
+                try:
+                    spec, cycle = demo_spec(settings)
+                    ids = manager.create(spec, cycle=cycle)
+                    app.state.demo_run = ids[0]
+                    log.info("demo run %s: abrupt / cf at %g Hz, until stopped", ids[0], settings.demo_rate_hz)
+                except Exception:
+                    log.exception("the demo run could not start")
+            web, app.state.rerun_web_url = _start_rerun_web(settings)
+            if settings.panel_port is not None:
+                try:
+                    from . import panel as panel_mod
+                except ImportError as e:
+                    log.info("no panel (%s)", e)
+                else:
+                    try:
+                        panel = panel_mod.start_panel(manager, settings.host, settings.panel_port, settings.base_url)
+                        port = getattr(panel, "port", None)
+                        get_port = getattr(getattr(panel, "server", None), "get_port", None)
+                        app.state.panel_port = port if isinstance(port, int) else (
+                            get_port() if callable(get_port) else settings.panel_port)
+                    except Exception:
+                        log.exception("the panel could not start; the service goes on without it")
+            yield
+        finally:
+            if panel is not None:
+                try:
+                    panel.stop()
+                except Exception:
+                    log.exception("panel stop failed")
+            manager.shutdown()
+            if web is not None:
+                web.terminate()
+                try:
+                    web.wait(5)
+                except subprocess.TimeoutExpired:
+                    web.kill()
+            app.state.manager = None
+
+    app = FastAPI(title="cfdash", version="0.1.0", lifespan=lifespan,
+                  description="Live CF-DeepSSSM runs: start, shift, watch, record (SPEC section 6).")
+    app.state.settings = settings
+    install_error_handlers(app)
+    for r in (health.router, scenarios.router, controllers.router, runs.router):
+        app.include_router(r)
+
+    static = find_static_dir()
+    if static is not None:
+        app.mount("/static", StaticFiles(directory=str(static)), name="static")
+
+    @app.get("/", include_in_schema=False)
+    def index():
+        if static is not None and (static / "index.html").is_file():
+            return FileResponse(static / "index.html", media_type="text/html")
+        return HTMLResponse(FALLBACK_PAGE)
+
+    return app

@@ -1,0 +1,177 @@
+"""Runs: create, list, inspect, command, telemetry pages, the SSE stream and the recording.
+
+Routes never touch a loop: they call the `RunManager`, whose worker applies commands between steps.
+Blocking manager calls run in sync routes (FastAPI's thread pool), so the event loop stays free.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import os
+from collections.abc import AsyncIterator, Iterator
+from typing import Annotated
+
+from fastapi import APIRouter, Header, HTTPException, Query, Response
+from fastapi.responses import StreamingResponse
+from fastapi.sse import EventSourceResponse, ServerSentEvent
+
+from cfdash.telemetry.store import encode
+
+from ..deps import AuthDep, ManagerDep, RunIdDep
+from ..manager import FINAL
+from ..schemas import CommandDone, ErrorOut, RunCreate, RunPublic, ShiftAccepted, ShiftCreate
+
+router = APIRouter(tags=["runs"])
+
+MAX_PAGE = 10_000          # records per telemetry page, whatever `limit` asks
+SSE_QUEUE = 4096           # per subscriber; the oldest events are dropped for a slow client
+ERRORS = {404: {"model": ErrorOut}, 409: {"model": ErrorOut}, 422: {"model": ErrorOut}}
+
+
+@router.post("/runs", status_code=201, response_model=RunPublic,
+             responses={**ERRORS, 401: {"model": ErrorOut}, 429: {"model": ErrorOut}})
+def create_run(body: RunCreate, manager: ManagerDep, _auth: AuthDep,
+               lockstep_with: Annotated[str | None, Query(max_length=100, description=(
+                   "also start a baseline run of this controller, stepped in lockstep"))] = None) -> dict:
+    """Start a run. `steps` omitted: the scenario's length; `steps: null`: until stopped."""
+    ids = manager.create(body.model_dump(exclude_unset=True), lockstep_with=lockstep_with)
+    return manager.get(ids[0])
+
+
+@router.get("/runs", response_model=list[RunPublic])
+def list_runs(manager: ManagerDep) -> list[dict]:
+    """Every run the service remembers, oldest first (`metrics` as last computed)."""
+    return manager.list()
+
+
+@router.get("/runs/{run_id}", response_model=RunPublic, responses=ERRORS)
+def get_run(run_id: RunIdDep, manager: ManagerDep) -> dict:
+    """State, step `t`, SPEC section-4 metrics so far, the error of a failed run."""
+    return manager.get(run_id)
+
+
+@router.post("/runs/{run_id}/shifts", status_code=202, response_model=ShiftAccepted,
+             responses={**ERRORS, 401: {"model": ErrorOut}})
+def inject_shift(run_id: RunIdDep, body: ShiftCreate, manager: ManagerDep, _auth: AuthDep) -> dict:
+    """Inject a shift (SPEC section 2, `at` optional: the next step). Returns the step it applies at."""
+    return manager.command(run_id, "shift", body.model_dump(exclude_unset=True))
+
+
+def _command(run_id: str, manager, kind: str) -> dict:
+    manager.command(run_id, kind)
+    return {"id": run_id, "state": manager.get(run_id)["state"]}
+
+
+@router.post("/runs/{run_id}/pause", response_model=CommandDone, responses={**ERRORS, 401: {"model": ErrorOut}})
+def pause_run(run_id: RunIdDep, manager: ManagerDep, _auth: AuthDep) -> dict:
+    """Pause a running run (409 otherwise)."""
+    return _command(run_id, manager, "pause")
+
+
+@router.post("/runs/{run_id}/resume", response_model=CommandDone, responses={**ERRORS, 401: {"model": ErrorOut}})
+def resume_run(run_id: RunIdDep, manager: ManagerDep, _auth: AuthDep) -> dict:
+    """Resume a paused run (409 otherwise)."""
+    return _command(run_id, manager, "resume")
+
+
+@router.post("/runs/{run_id}/stop", response_model=CommandDone, responses={**ERRORS, 401: {"model": ErrorOut}})
+def stop_run(run_id: RunIdDep, manager: ManagerDep, _auth: AuthDep) -> dict:
+    """Stop a running or paused run; returns once its telemetry and recording are closed."""
+    return _command(run_id, manager, "stop")
+
+
+@router.get("/runs/{run_id}/telemetry", responses={
+    200: {"description": "step records (SPEC section 7), oldest first",
+          "content": {"application/json": {"schema": {"type": "array", "items": {"type": "object"}}}}},
+    **ERRORS})
+def telemetry(run_id: RunIdDep, manager: ManagerDep,
+              since: Annotated[int, Query(ge=0, le=2**62, description="first step t")] = 0,
+              limit: Annotated[int, Query(ge=1, le=100_000, description=f"at most this many (pages of at most {MAX_PAGE})")] = 1000,
+              ) -> Response:
+    """Step records t = since .. since+limit-1 that exist. `X-Next-Since` says where the next page starts."""
+    lines = manager.telemetry_json(run_id, since, min(limit, MAX_PAGE))
+    nxt = since + len(lines)
+    return Response("[" + ",".join(lines) + "]", media_type="application/json",
+                    headers={"X-Next-Since": str(nxt), "X-Run-T": str(manager.get(run_id)["t"])})
+
+
+@router.get("/runs/{run_id}/stream", response_class=EventSourceResponse, responses=ERRORS)
+async def stream(run_id: RunIdDep, manager: ManagerDep,
+                 since: Annotated[int | None, Query(ge=0, le=2**62, description="replay the records from this step first")] = None,
+                 last_event_id: Annotated[str | None, Header(max_length=30)] = None,
+                 ) -> AsyncIterator[ServerSentEvent]:
+    """Server-Sent Events: `state` (first, and on every change), `step` (one record per step, id = t)
+    and `shift`. Ends after the run's final state. `since` (or a `Last-Event-ID` on reconnection)
+    replays the stored records from that step before the live ones."""
+    if since is None and last_event_id is not None and last_event_id.strip().isdigit():
+        since = int(last_event_id) + 1
+    loop = asyncio.get_running_loop()
+    q: asyncio.Queue = asyncio.Queue(maxsize=SSE_QUEUE)
+
+    def put(item: tuple) -> None:
+        if q.full():
+            q.get_nowait()
+        q.put_nowait(item)
+
+    def on_event(event: str, data: dict) -> None:   # worker thread: cheap, hands over to the event loop
+        loop.call_soon_threadsafe(put, (event, data))
+
+    unsubscribe = manager.subscribe(run_id, on_event)
+    try:
+        info = manager.get(run_id)
+        yield ServerSentEvent(event="state", raw_data=encode(
+            {"id": run_id, "state": info["state"], "t": info["t"], "error": info["error"]}))
+        last_t = -1
+        if since is not None:
+            pos = since
+            while True:
+                page = await asyncio.to_thread(manager.telemetry_json, run_id, pos, 1000)
+                for line in page:
+                    yield ServerSentEvent(event="step", id=str(pos), raw_data=line)
+                    pos += 1
+                if len(page) < 1000:
+                    break
+            last_t = pos - 1
+        if info["state"] in FINAL:
+            return
+        while True:
+            event, data = await q.get()
+            if event == "step":
+                t = data["t"]
+                if t <= last_t:
+                    continue
+                last_t = t
+                yield ServerSentEvent(event="step", id=str(t), raw_data=getattr(data, "json", None) or encode(data))
+            else:
+                yield ServerSentEvent(event=event, raw_data=encode(data))
+                if event == "state" and data.get("state") in FINAL:
+                    return
+    finally:
+        unsubscribe()
+
+
+@router.get("/runs/{run_id}/recording.rrd", responses={
+    200: {"description": "the run's Rerun recording", "content": {"application/octet-stream": {}}}, **ERRORS})
+def recording(run_id: RunIdDep, manager: ManagerDep) -> Response:
+    """The .rrd file; for an active run, what has been written so far (readable, footer added at the end)."""
+    path = manager.recording_path(run_id)
+    manager.flush_recording(run_id)
+    if not os.path.exists(path):
+        raise HTTPException(404, f"run_id: run {run_id!r} has no recording file")
+    size = os.path.getsize(path)
+
+    def chunks() -> Iterator[bytes]:   # exactly `size` bytes, even while the file grows
+        left = size
+        with open(path, "rb") as f:
+            while left > 0:
+                b = f.read(min(1 << 20, left))
+                if not b:
+                    break
+                left -= len(b)
+                yield b
+
+    return StreamingResponse(chunks(), media_type="application/octet-stream",
+                             headers={"Content-Length": str(size),
+                                      "Content-Disposition": f'attachment; filename="{run_id}.rrd"'})
+
+
