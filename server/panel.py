@@ -187,7 +187,8 @@ class Panel:
             self.h_ctl = gui.add_dropdown("Controller", options=tuple(CONTROLLERS), initial_value="cf")
             self.h_mdl = gui.add_dropdown("Model", options=tuple(MODEL_FAMILIES), initial_value="linear")
             self.h_seed = gui.add_number("Seed", initial_value=0, min=0, step=1)
-            self.h_steps = gui.add_number("Steps (0 = scenario)", initial_value=0, min=0, step=1)
+            self.h_steps = gui.add_number("Steps (0 = scenario, -1 = until stopped)", initial_value=0, min=-1,
+                                          step=1)
             self.h_rate = gui.add_number("Rate Hz (0 = max)", initial_value=25.0, min=0.0, step=1.0)
             self.h_cmp = gui.add_checkbox("Compare (lockstep)", initial_value=True)
             self.h_basectl = gui.add_dropdown("Baseline", options=tuple(c for c in CONTROLLERS if c != "cf"),
@@ -332,8 +333,10 @@ class Panel:
     def _start(self) -> None:
         spec: dict[str, Any] = {"scenario": self.h_scn.value, "controller": self.h_ctl.value,
                                 "model": self.h_mdl.value, "seed": int(self.h_seed.value),
-                                "steps": int(self.h_steps.value) or None,
                                 "rate_hz": float(self.h_rate.value) or None}
+        steps = int(self.h_steps.value)
+        if steps != 0:      # omitted: the scenario's length; None: until stopped (as POST /runs)
+            spec["steps"] = None if steps < 0 else steps
         lock = self.h_basectl.value if self.h_cmp.value else None
         try:
             ids = self.manager.create(spec, lockstep_with=lock)
