@@ -44,7 +44,7 @@ from pathlib import Path
 import numpy as np
 
 from ..scenario import Scenario
-from .base import Belief, GradInfo, LatentModel, gauss_logpdf, predict, update
+from .base import LOG2PI, Belief, GradInfo, LatentModel, gauss_logpdf, predict, update
 
 LV_MIN = math.log(1e-7)
 LV_MAX = math.log(1.0)
@@ -98,44 +98,117 @@ def plant_key(scenario: Scenario) -> list[float]:
 
 
 # ------------------------------------------------------------------------------------- numpy MLPs
+def _diag(v: np.ndarray) -> np.ndarray:
+    n = len(v)
+    out = np.zeros((n, n))
+    out.flat[::n + 1] = v
+    return out
+
+
+class _Point:
+    """One head evaluated at one point: mean (dm,), var (dm,), Jm = d mean / d a (dm, din),
+    J (2 dm, din) = d [mean; lv] / d a before clamping, live (dm,) = lv not clamped, h2 (H,) and
+    M = d h2 / d a (H, din)."""
+
+    __slots__ = ("mean", "var", "Jm", "J", "live", "h2", "M")
+
+    def __init__(self, mean, var, Jm, J, live, h2, M):
+        self.mean, self.var, self.Jm, self.J, self.live, self.h2, self.M = mean, var, Jm, J, live, h2, M
+
+    @property
+    def Jlv(self) -> np.ndarray:
+        """d lv / d a (dm, din), zero where lv is clamped."""
+        dm = len(self.mean)
+        return self.J[dm:] * self.live[:, None]
+
+
 class _Head:
-    """One head: mean = K a + W3[:dm] h2 + b3[:dm], lv = clamp(W3[dm:] h2 + b3[dm:]), a (n, din)."""
+    """One head: mean = K a + W3[:dm] h2 + b3[:dm], lv = clamp(W3[dm:] h2 + b3[dm:]).
+
+    The hidden features h2(a) and their Jacobian M(a) = diag(mask2) W2 diag(mask1) W1 depend only on
+    W1, b1, W2, b2, which are never adapted online, so they are memoised per input point (the EKF,
+    the gradient and the re-prediction after an update meet the same points several times a step).
+    A point costs one product: [K W3m; 0 W3v] @ [[a, I], [h2, M]] = [[mean - b3m, Jm], [lv - b3v, Jlv]].
+    """
 
     def __init__(self, p: dict[str, np.ndarray], name: str):
         self.W1, self.b1 = p[f"{name}.W1"], p[f"{name}.b1"]
         self.W2, self.b2 = p[f"{name}.W2"], p[f"{name}.b2"]
         self.W3, self.b3 = p[f"{name}.W3"], p[f"{name}.b3"]
         self.K = p[f"{name}.K"]
-        self.dm = self.K.shape[0]
+        self.dm, self.din = self.K.shape
+        self.H = self.W1.shape[0]
+        self._memo: dict[bytes, np.ndarray] = {}
+        self.refresh()
 
-    def eval(self, a: np.ndarray, jac: bool = True) -> dict[str, np.ndarray]:
-        """mean (n, dm), var (n, dm) and, with jac, Jm (n, dm, din), Jlv (n, dm, din), h2, M, live."""
+    def refresh(self) -> None:
+        """Rebuild the stacked output weights after K, W3 or b3 changed."""
+        dm, din = self.dm, self.din
+        Wa = np.zeros((2 * dm, din + self.H))
+        Wa[:dm, :din] = self.K
+        Wa[:, din:] = self.W3
+        self._Wa = Wa
+
+    def features(self, a: np.ndarray) -> np.ndarray:
+        """X = [[a, I], [h2, M]] (din + H, 1 + din), memoised."""
+        key = a.tobytes()
+        X = self._memo.get(key)
+        if X is not None:
+            return X
+        din = self.din
+        a1 = self.W1 @ a + self.b1
+        m1 = a1 > 0.0
+        a2 = self.W2 @ (a1 * m1) + self.b2
+        m2 = a2 > 0.0
+        X = np.empty((din + self.H, 1 + din))
+        X[:din, 0] = a
+        X[:din, 1:] = np.eye(din)
+        X[din:, 0] = a2 * m2
+        X[din:, 1:] = m2[:, None] * (self.W2 @ (m1[:, None] * self.W1))
+        if len(self._memo) > 256:
+            self._memo.clear()
+        self._memo[key] = X
+        return X
+
+    def point(self, a: np.ndarray) -> _Point:
+        dm, din = self.dm, self.din
+        X = self.features(a)
+        R = self._Wa @ X
+        out = R[:, 0] + self.b3
+        lv = out[dm:]
+        live = (lv > LV_MIN) & (lv < LV_MAX)
+        var = np.exp(np.minimum(np.maximum(lv, LV_MIN), LV_MAX))
+        return _Point(out[:dm], var, R[:dm, 1:], R[:, 1:], live, X[din:, 0], X[din:, 1:])
+
+    def var(self, a: np.ndarray) -> np.ndarray:
+        X = self.features(a)
+        lv = self.W3[self.dm:] @ X[self.din:, 0] + self.b3[self.dm:]
+        return np.exp(np.minimum(np.maximum(lv, LV_MIN), LV_MAX))
+
+    def batch(self, a: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """a (n, din) -> mean (n, dm), var (n, dm), Jm (n, dm, din)."""
         dm = self.dm
         a1 = a @ self.W1.T + self.b1
         m1 = a1 > 0.0
-        h1 = a1 * m1
-        a2 = h1 @ self.W2.T + self.b2
+        a2 = (a1 * m1) @ self.W2.T + self.b2
         m2 = a2 > 0.0
-        h2 = a2 * m2
-        out = h2 @ self.W3.T + self.b3
-        lv_raw = out[:, dm:]
-        live = (lv_raw > LV_MIN) & (lv_raw < LV_MAX)
-        lv = np.clip(lv_raw, LV_MIN, LV_MAX)
-        r = {"mean": a @ self.K.T + out[:, :dm], "var": np.exp(lv), "h2": h2}
-        if jac:
-            M = (m2[:, :, None] * self.W2) @ (m1[:, :, None] * self.W1)   # d h2 / d a, (n, H, din)
-            J = self.W3 @ M                                                # (n, 2 dm, din)
-            r["Jm"] = self.K[None] + J[:, :dm]
-            r["Jlv"] = J[:, dm:] * live[:, :, None]
-            r["M"] = M
-            r["live"] = live
-        return r
+        out = (a2 * m2) @ self.W3.T + self.b3
+        # Jm_k = K + W3m diag(m2_k) W2 diag(m1_k) W1, batched over the n points
+        J = ((self.W3[:dm][None] * m2[:, None, :]) @ self.W2 * m1[:, None, :]) @ self.W1
+        var = np.exp(np.minimum(np.maximum(out[:, dm:], LV_MIN), LV_MAX))
+        return a @ self.K.T + out[:, :dm], var, self.K[None] + J
 
 
-def _logpdf_terms(e: np.ndarray, S: np.ndarray) -> tuple[float, np.ndarray, np.ndarray]:
-    logp, g, _ = gauss_logpdf(e, S)
-    Sinv = np.linalg.inv(S)
-    return logp, g, Sinv
+def _logpdf2(e: np.ndarray, S: np.ndarray) -> tuple[float, np.ndarray, np.ndarray]:
+    """log N(e; 0, S), S^-1 e and S^-1 for a 2 x 2 S (closed form; the general case falls back)."""
+    if S.shape != (2, 2):
+        logp, g, _ = gauss_logpdf(e, S)
+        return logp, g, np.linalg.inv(S)
+    a, b, d = S[0, 0], S[0, 1], S[1, 1]
+    det = a * d - b * b
+    Sinv = np.array([[d, -b], [-b, a]]) / det
+    g = Sinv @ e
+    return -0.5 * (float(e @ g) + math.log(det) + 2.0 * LOG2PI), g, Sinv
 
 
 class DeepModel(LatentModel):
@@ -154,9 +227,6 @@ class DeepModel(LatentModel):
         self.ny = 2
         self.nx = 2
         self.hidden = int(meta["hidden"])
-        self._build()
-
-    def _build(self) -> None:
         p = self.params
         self.f = _Head(p, "trans")
         self.o = _Head(p, "obs")
@@ -164,47 +234,43 @@ class DeepModel(LatentModel):
         self._qcache: dict[bytes, np.ndarray] = {}
         self._R_last: np.ndarray | None = None
         nz, ny, H = self.nz, self.ny, self.hidden
-        if self.adapt == "skip":
+        if adapt == "skip":
             self._blocks = {"A": slice(0, nz * nz), "B": slice(nz * nz, nz * nz + nz),
                             "C": slice(nz * nz + nz, nz * nz + nz + ny * nz)}
         else:
             nA = nz * (H + 1)
             self._blocks = {"A": slice(0, nA), "C": slice(nA, nA + ny * (H + 1))}
         self._p = max(s.stop for s in self._blocks.values())
+        self._a = np.empty(nz + 1)
+
+    def _za(self, z, u) -> np.ndarray:
+        a = np.empty(self.nz + 1)
+        a[:self.nz] = z
+        a[self.nz] = u
+        return a
 
     # ---------------------------------------------------------------- LatentModel: local models
     def transition(self, z, u, t):
-        a = np.empty((1, self.nz + 1))
-        a[0, :self.nz] = z
-        a[0, self.nz] = u
-        r = self.f.eval(a)
-        J = r["Jm"][0]
-        A = J[:, :self.nz]
-        B = J[:, self.nz:]
-        c = r["mean"][0] - A @ z - B[:, 0] * u
-        self._remember_q(z, u, r["var"][0])
+        a = self._za(z, u)
+        r = self.f.point(a)
+        A = r.Jm[:, :self.nz]
+        B = r.Jm[:, self.nz:]
+        c = r.mean - A @ z - B[:, 0] * u
+        self._qcache[a.tobytes()] = r.var
         return A, B, c
 
-    def _remember_q(self, z, u, var) -> None:
-        if len(self._qcache) > 64:
-            self._qcache.clear()
-        self._qcache[np.asarray(z, float).tobytes() + np.float64(u).tobytes()] = var
-
     def process_cov(self, z, u):
-        key = np.asarray(z, float).tobytes() + np.float64(u).tobytes()
-        var = self._qcache.get(key)
+        a = self._za(z, u)
+        var = self._qcache.get(a.tobytes())
         if var is None:
-            a = np.concatenate([np.asarray(z, float), [float(u)]])[None]
-            var = self.f.eval(a, jac=False)["var"][0]
-            self._remember_q(z, u, var)
-        return np.diag(var)
+            var = self.f.var(a)
+        return _diag(var)
 
     def observation(self, z, t):
-        r = self.o.eval(np.asarray(z, float)[None])
-        C = r["Jm"][0]
-        d = r["mean"][0] - C @ z
-        self._R_last = np.diag(r["var"][0])
-        return C, d
+        z = np.asarray(z, float)
+        r = self.o.point(z)
+        self._R_last = _diag(r.var)
+        return r.Jm, r.mean - r.Jm @ z
 
     def obs_cov(self):
         """R at the point of the last `observation` call (the EKF always calls them in that order)."""
@@ -213,30 +279,30 @@ class DeepModel(LatentModel):
         return self._R_last
 
     def decoder(self, z):
-        r = self.d.eval(np.asarray(z, float)[None])
-        D = r["Jm"][0]
-        return D, r["mean"][0] - D @ z, np.diag(r["var"][0])
+        z = np.asarray(z, float)
+        r = self.d.point(z)
+        return r.Jm, r.mean - r.Jm @ z, _diag(r.var)
 
     def transitions_along(self, zs, us, t):
-        n = len(us)
-        a = np.empty((n, self.nz + 1))
-        a[:, :self.nz] = zs[:n]
-        a[:, self.nz] = us
-        r = self.f.eval(a)
-        Jm, mean, var = r["Jm"], r["mean"], r["var"]
-        out = []
+        n, nz = len(us), self.nz
+        a = np.empty((n, nz + 1))
+        a[:, :nz] = zs[:n]
+        a[:, nz] = us
+        mean, var, Jm = self.f.batch(a)
+        A = Jm[:, :, :nz]
+        B = Jm[:, :, nz:]
+        c = mean - np.einsum("kij,kj->ki", A, a[:, :nz]) - B[:, :, 0] * a[:, nz:]
+        if len(self._qcache) > 256:
+            self._qcache.clear()
         for k in range(n):
-            A = Jm[k, :, :self.nz]
-            B = Jm[k, :, self.nz:]
-            c = mean[k] - A @ zs[k] - B[:, 0] * us[k]
-            out.append((A, B, c))
-            self._remember_q(zs[k], float(us[k]), var[k])
-        return out
+            self._qcache[a[k].tobytes()] = var[k]
+        return [(A[k], B[k], c[k]) for k in range(n)]
 
     def decoders_along(self, zs):
-        r = self.d.eval(np.asarray(zs, float))
-        Jm, mean, var = r["Jm"], r["mean"], r["var"]
-        return [(Jm[k], mean[k] - Jm[k] @ zs[k], np.diag(var[k])) for k in range(len(zs))]
+        zs = np.asarray(zs, float)
+        mean, var, Jm = self.d.batch(zs)
+        e = mean - np.einsum("kij,kj->ki", Jm, zs)
+        return [(Jm[k], e[k], _diag(var[k])) for k in range(len(zs))]
 
     def initial_belief(self) -> Belief:
         """The latent point that decodes to the origin (Newton on the decoder), covariance 0.01 I."""
@@ -246,36 +312,36 @@ class DeepModel(LatentModel):
             z = np.linalg.lstsq(D, -e, rcond=None)[0]
         return Belief(z, 0.01 * np.eye(self.nz))
 
+    def clone(self) -> DeepModel:
+        return DeepModel(self.params, self.meta, self.adapt)
+
     # ---------------------------------------------------------------- adaptation
     def get_params(self) -> np.ndarray:
-        p, nz, ny = self.params, self.nz, self.ny
+        f, o, nz, ny = self.f, self.o, self.nz, self.ny
         if self.adapt == "skip":
-            K = p["trans.K"]
-            return np.concatenate([K[:, :nz].ravel(), K[:, nz], p["obs.K"].ravel()])
-        return np.concatenate([p["trans.W3"][:nz].ravel(), p["trans.b3"][:nz],
-                               p["obs.W3"][:ny].ravel(), p["obs.b3"][:ny]])
+            return np.concatenate([f.K[:, :nz].ravel(), f.K[:, nz], o.K.ravel()])
+        return np.concatenate([f.W3[:nz].ravel(), f.b3[:nz], o.W3[:ny].ravel(), o.b3[:ny]])
 
     def set_params(self, theta: np.ndarray) -> None:
+        """Writes theta into the live arrays (the memoised hidden features stay valid: theta never
+        touches W1, b1, W2, b2)."""
         theta = np.asarray(theta, float)
         if theta.shape != (self._p,):
             raise ValueError(f"theta must have shape ({self._p},), got {theta.shape}")
-        p, nz, ny, H = self.params, self.nz, self.ny, self.hidden
+        f, o, nz, ny, H = self.f, self.o, self.nz, self.ny, self.hidden
         if self.adapt == "skip":
-            K = p["trans.K"].copy()
-            K[:, :nz] = theta[:nz * nz].reshape(nz, nz)
-            K[:, nz] = theta[nz * nz:nz * nz + nz]
-            p["trans.K"] = K
-            p["obs.K"] = theta[nz * nz + nz:].reshape(ny, nz).copy()
+            f.K[:, :nz] = theta[:nz * nz].reshape(nz, nz)
+            f.K[:, nz] = theta[nz * nz:nz * nz + nz]
+            o.K[:] = theta[nz * nz + nz:].reshape(ny, nz)
         else:
-            W3f, b3f = p["trans.W3"].copy(), p["trans.b3"].copy()
-            W3f[:nz] = theta[:nz * H].reshape(nz, H)
-            b3f[:nz] = theta[nz * H:nz * (H + 1)]
+            f.W3[:nz] = theta[:nz * H].reshape(nz, H)
+            f.b3[:nz] = theta[nz * H:nz * (H + 1)]
             off = nz * (H + 1)
-            W3o, b3o = p["obs.W3"].copy(), p["obs.b3"].copy()
-            W3o[:ny] = theta[off:off + ny * H].reshape(ny, H)
-            b3o[:ny] = theta[off + ny * H:off + ny * (H + 1)]
-            p["trans.W3"], p["trans.b3"], p["obs.W3"], p["obs.b3"] = W3f, b3f, W3o, b3o
-        self._build()
+            o.W3[:ny] = theta[off:off + ny * H].reshape(ny, H)
+            o.b3[:ny] = theta[off + ny * H:off + ny * (H + 1)]
+        f.refresh()
+        o.refresh()
+        self._qcache.clear()
 
     def param_blocks(self) -> dict[str, slice]:
         return dict(self._blocks)
@@ -292,7 +358,7 @@ class DeepModel(LatentModel):
         prior["C"] = prior.get("C", 1.0) * 10.0
         return replace(base, prior=prior)
 
-    def _dtheta(self, mu: np.ndarray, u: float, zp: np.ndarray, rf: dict, ro: dict):
+    def _dtheta(self, mu: np.ndarray, u: float, zp: np.ndarray, rf: _Point, ro: _Point):
         """d zp / d theta (nz, p), d A / d theta (nz, nz, p), d o / d theta at fixed zp (ny, p) and
         d C / d theta at fixed zp (ny, nz, p)."""
         nz, ny, H, p = self.nz, self.ny, self.hidden, self._p
@@ -302,18 +368,16 @@ class DeepModel(LatentModel):
         dC = np.zeros((ny, nz, p))
         if self.adapt == "skip":
             for i in range(nz):
-                for j in range(nz):
-                    dzp[i, i * nz + j] = mu[j]
-                    dA[i, j, i * nz + j] = 1.0
+                dzp[i, i * nz:(i + 1) * nz] = mu
+                dA[i, :, i * nz:(i + 1) * nz] = np.eye(nz)
                 dzp[i, nz * nz + i] = u
             off = nz * nz + nz
             for i in range(ny):
-                for j in range(nz):
-                    dod[i, off + i * nz + j] = zp[j]
-                    dC[i, j, off + i * nz + j] = 1.0
+                dod[i, off + i * nz:off + (i + 1) * nz] = zp
+                dC[i, :, off + i * nz:off + (i + 1) * nz] = np.eye(nz)
         else:
-            h2f, Mf = rf["h2"][0], rf["M"][0][:, :nz]
-            h2o, Mo = ro["h2"][0], ro["M"][0]
+            h2f, Mf = rf.h2, rf.M[:, :nz]
+            h2o, Mo = ro.h2, ro.M
             for i in range(nz):
                 dzp[i, i * H:(i + 1) * H] = h2f
                 dzp[i, nz * H + i] = 1.0
@@ -336,26 +400,34 @@ class DeepModel(LatentModel):
         """
         mu, P = belief.mean, belief.cov
         nz = self.nz
-        a = np.empty((1, nz + 1))
-        a[0, :nz] = mu
-        a[0, nz] = u
-        rf = self.f.eval(a)
-        A = rf["Jm"][0][:, :nz]
-        zp = rf["mean"][0]
-        Pp = A @ P @ A.T + np.diag(rf["var"][0])
+        rf = self.f.point(self._za(mu, u))
+        A = rf.Jm[:, :nz]
+        zp = rf.mean
+        Pp = A @ P @ A.T + _diag(rf.var)
         Pp = 0.5 * (Pp + Pp.T)
-        ro = self.o.eval(zp[None])
-        C = ro["Jm"][0]
-        r = ro["var"][0]
-        S = C @ Pp @ C.T + np.diag(r)
+        ro = self.o.point(zp)
+        C = ro.Jm
+        r = ro.var
+        S = C @ Pp @ C.T + _diag(r)
         S = 0.5 * (S + S.T)
-        e = y - ro["mean"][0]
-        logp, g, Sinv = _logpdf_terms(e, S)
+        e = y - ro.mean
+        logp, g, Sinv = _logpdf2(e, S)
         W = 0.5 * (np.outer(g, g) - Sinv)
+        Jlv = ro.Jlv
+        G = C.T @ W @ C
+        if self.adapt == "skip":
+            # closed form of the general expression below for theta = (vec A, B, vec C)
+            ny = self.ny
+            w = C.T @ g + Jlv.T @ (np.diag(W) * r)
+            gA = np.outer(w, mu) + 2.0 * G @ A @ P
+            gC = np.outer(g, zp) + 2.0 * W @ C @ Pp
+            grad = np.concatenate([gA.ravel(), w * u, gC.ravel()])
+            do = np.concatenate([(C[:, :, None] * mu[None, None, :]).reshape(ny, nz * nz), C * u,
+                                 np.kron(np.eye(ny), zp)], axis=1)
+            return GradInfo(float(logp), grad, do, S, e)
         dzp, dA, dod, dC = self._dtheta(mu, u, zp, rf, ro)
         do = dod + C @ dzp
-        dR = r[:, None] * (ro["Jlv"][0] @ dzp)                   # (ny, p)
-        G = C.T @ W @ C
+        dR = r[:, None] * (Jlv @ dzp)                           # (ny, p)
         grad = g @ do + np.diag(W) @ dR
         grad += 2.0 * np.einsum("ack,ca->k", dA, P @ A.T @ G)
         grad += 2.0 * np.einsum("iak,ai->k", dC, Pp @ C.T @ W)
