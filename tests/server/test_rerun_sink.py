@@ -1,0 +1,63 @@
+"""RerunSink: a real closed loop recorded, read back with rerun's reader and verified by `rerun rrd verify`."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+
+from cfdash.core.loop import ClosedLoop
+from cfdash.core.scenario import get_scenario, parse_shift
+from cfdash.telemetry.rerun_sink import RerunSink
+
+from srv_rrd_read import entity_steps, scalars_by_step, text_logs
+
+A1 = [[0.97, 0.08], [-0.12, 0.96]]
+
+
+def _rerun_bin() -> str:
+    return os.path.join(os.path.dirname(sys.executable), "rerun")
+
+
+def test_recording_round_trips_every_step_and_the_shift(tmp_path):
+    sc = get_scenario("abrupt").with_steps(150)
+    path = str(tmp_path / "run.rrd")
+    sink = RerunSink(path, "test-run", sc, "cf")
+    sink.flush_every = 17     # several column batches, one partial at the end
+    recs: list[dict] = []
+    loop = ClosedLoop(sc, "cf", "linear", 0, sinks=[recs.append, sink])
+    for _ in range(80):
+        loop.step()
+    at = loop.inject(parse_shift({"target": "A", "to": A1}, "", default_at=0))
+    for _ in range(70):
+        loop.step()
+    sink.close()
+    sink.close()   # idempotent
+    assert at == 80
+
+    xs = scalars_by_step(path, "/timeseries/state/x")
+    assert sorted(xs) == list(range(150))
+    for r in recs:
+        assert xs[r["t"]] == r["x"]            # exact float64 round trip
+    us = scalars_by_step(path, "/timeseries/input/u")
+    assert [us[r["t"]][0] for r in recs] == [r["u"] for r in recs]
+    cfi = scalars_by_step(path, "/timeseries/cfi/cfi")
+    assert [cfi[r["t"]][0] for r in recs] == [r["cfi"] for r in recs]
+    steps = entity_steps(path)
+    for ent in ("/phase/state", "/phase/plan", "/phase/tight_box", "/timeseries/tightening/beta"):
+        assert steps[ent] == set(range(150)), ent
+    assert steps["/events/shifts"] == {80}
+    assert any("shift at step 80" in t for t in text_logs(path, "/events/shifts"))
+
+    v = subprocess.run([_rerun_bin(), "rrd", "verify", path], capture_output=True, text=True, timeout=60)
+    assert v.returncode == 0, v.stderr[-500:]
+
+
+def test_cli_run_writes_a_verified_recording(tmp_path):
+    path = str(tmp_path / "cli.rrd")
+    p = subprocess.run([sys.executable, "-m", "cfdash.cli", "run", "--scenario", "abrupt", "--controller", "nominal",
+                        "--steps", "60", "--rrd", path, "--json"], capture_output=True, text=True, timeout=120)
+    assert p.returncode == 0, p.stderr[-500:]
+    assert sorted(scalars_by_step(path, "/timeseries/state/x")) == list(range(60))
+    v = subprocess.run([_rerun_bin(), "rrd", "verify", path], capture_output=True, text=True, timeout=60)
+    assert v.returncode == 0, v.stderr[-500:]
