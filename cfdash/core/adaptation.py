@@ -25,7 +25,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .models.base import Belief, LatentModel
+from .models.base import Belief, LatentModel, gauss_logpdf, inv_sym, predict, update
 
 
 @dataclass(frozen=True)
@@ -88,11 +88,9 @@ class AdaptStep:
 class Adapter:
     """Rate-limited, surprise-modulated Gauss-Newton ascent on the predictive log-likelihood.
 
-    `active` names the parameter blocks the step may move; the other blocks are held to the
-    pre-trained values by a strong prior (they are pulled back, within the same rate limit).
+    `active` names the parameter blocks the step may move (None: every block); the others hold
+    their values, or return towards `anchor` when it is given (within the same rate limit).
     """
-
-    FROZEN_PRECISION = 1e6
 
     def __init__(self, model: LatentModel, cfg: AdaptConfig):
         self.cfg = cfg
@@ -107,36 +105,47 @@ class Adapter:
         self.t_event = -10**9
         self._p = p
         self._eye = 1e-9 * np.eye(p)
+        self._idx_cache: dict[tuple, np.ndarray] = {}
 
     def eta(self, t: int) -> float:
         c = self.cfg
         return c.eta_min + (c.eta_max - c.eta_min) / (1.0 + max(t - self.t_event, 0) / c.decay_steps)
 
-    def _lam(self, active: tuple[str, ...] | None) -> np.ndarray:
-        if active is None:
-            return self.Lam
-        lam = np.full(self._p, self.FROZEN_PRECISION)
-        for name in active:
-            lam[self.blocks[name]] = self.Lam[self.blocks[name]]
-        return lam
+    def _active_idx(self, active: tuple[str, ...]) -> np.ndarray:
+        key = tuple(active)
+        idx = self._idx_cache.get(key)
+        if idx is None:
+            idx = np.array(sorted(i for name in active for i in range(self._p)[self.blocks[name]]), dtype=int)
+            self._idx_cache[key] = idx
+        return idx
 
     def step(self, model: LatentModel, belief: Belief, u: float, y: np.ndarray, t: int,
-             s: SurpriseStats, active: tuple[str, ...] | None = None) -> AdaptStep:
+             s: SurpriseStats, active: tuple[str, ...] | None = None,
+             anchor: np.ndarray | None = None) -> AdaptStep:
         c = self.cfg
         if s.smoothed > c.event_threshold:
             self.t_event = t
-        gi = model.pred_loglik_grad(belief, u, y, t)
+        try:
+            gi = model.pred_loglik_grad(belief, u, y, t, full=not c.scoring)
+        except TypeError:  # a model without the `full` switch
+            gi = model.pred_loglik_grad(belief, u, y, t)
         theta = model.get_params()
-        lam = self._lam(active)
-        Sinv = np.linalg.inv(gi.o_cov)
-        info = gi.jac.T @ Sinv @ gi.jac
+        Sinv = inv_sym(gi.o_cov)
+        JtS = gi.jac.T @ Sinv
+        info = JtS @ gi.jac
         self.F = info if self.F is None else (1 - c.info_smoothing) * self.F + c.info_smoothing * info
-        score = gi.jac.T @ (Sinv @ gi.innov) if c.scoring else gi.grad
-        if active is not None:
-            mask = lam < self.FROZEN_PRECISION
-            score = np.where(mask, score, 0.0)
-        g = score - lam * (theta - self.theta0)
-        delta = np.linalg.solve(self.F + np.diag(lam) + self._eye, g)
+        score = JtS @ gi.innov if c.scoring else gi.grad
+        if active is None:
+            g = score - self.Lam * (theta - self.theta0)
+            delta = np.linalg.solve(self.F + np.diag(self.Lam) + self._eye, g)
+        else:
+            # Only the active blocks move (Gauss-Newton on their sub-block); the others hold.
+            ia = self._active_idx(active)
+            delta = np.zeros(self._p) if anchor is None else anchor - theta
+            if len(ia):
+                Fa = self.F[np.ix_(ia, ia)] + np.diag(self.Lam[ia])
+                ga = score[ia] - self.Lam[ia] * (theta[ia] - self.theta0[ia])
+                delta[ia] = np.linalg.solve(Fa, ga)
         eta = self.eta(t)
         alpha = eta / (1.0 + s.norm) if c.policy == "theorem1" else eta
         step = alpha * delta
@@ -164,72 +173,82 @@ class HypothesisConfig:
 
 
 class _Shadow:
-    def __init__(self, model: LatentModel, active: tuple[str, ...] | None, rate: float):
+    def __init__(self, model: LatentModel, active: tuple[str, ...] | None, rate: float, belief: Belief):
         self.model = model
         self.active = active
         cfg = AdaptConfig(eta_min=rate, eta_max=rate, rate_limit=False)
         self.adapter = Adapter(model, cfg) if active else None
-        self.belief: Belief | None = None
+        self.belief = belief
         self.score = 0.0
         self.monitor = SurpriseMonitor()
 
 
 class HypothesisBank:
-    """Shadow models, one per hypothesis plus the frozen pre-trained one ("none").
+    """Competing explanations of a surprise, spawned at a surprise event and scored for `window` steps.
 
-    Each shadow runs its own filter and, for a hypothesis, its own fast adaptation of only that
-    hypothesis' blocks; its score is the EWMA of log p(o[t+1] | z_t, u_t). The winner is the
-    hypothesis whose score beats the current winner by `margin` and every rival hypothesis by
-    `separation` (start: "none"); when two explanations fit about equally well the bank keeps the
-    current one rather than reorganise on a guess. The choice is open only for `window` steps after a
-    surprise event, so noise in a quiet regime never restructures the model. A dynamics shift
+    At an event each hypothesis gets a shadow copy of the current model and belief: "none" keeps the
+    model as it is, "A" adapts only the dynamics, "C" only the sensor map. Each shadow runs its own
+    filter and fast adaptation; its score is the EWMA of log p(o[t+1] | z_t, u_t). The winner (start:
+    the current one) changes to a hypothesis whose score beats it by `margin` and every rival
+    hypothesis by `separation`; when two explanations fit about equally well the bank keeps the
+    current one rather than reorganise on a guess. The bank closes `window` steps after the last
+    event, so a quiet regime costs nothing and noise never restructures the model. A dynamics shift
     changes the eigenvalues of the output-space dynamics, which no sensor change (a similarity
     transform) can reproduce, and a sensor change moves the input gain C B, which A alone cannot:
-    so the likelihoods separate the two, while the gradient alone cannot.
+    so the likelihoods separate the two, while the one-step gradient alone cannot.
     """
 
-    def __init__(self, model: LatentModel, cfg: HypothesisConfig):
-        from .models.base import predict as _p, update as _u
-
-        self._predict, self._update = _p, _u
+    def __init__(self, cfg: HypothesisConfig):
         self.cfg = cfg
-        self.shadows: dict[str, _Shadow] = {"none": _Shadow(model.clone(), None, cfg.shadow_rate)}
-        for name, blocks in cfg.hypotheses:
-            self.shadows[name] = _Shadow(model.clone(), blocks, cfg.shadow_rate)
         self.blocks = dict(cfg.hypotheses)
+        self.shadows: dict[str, _Shadow] = {}
         self.winner = "none"
+        self.open = False
         self.n = 0
+        self.opened_at: list[int] = []
+        self.anchor: np.ndarray | None = None
 
     def active(self) -> tuple[str, ...]:
         return self.blocks.get(self.winner, ())
 
-    def observe(self, y: np.ndarray, u_prev: float, t: int, t_event: int = -10**9) -> str:
-        from .models.base import Predictive
+    def target(self) -> np.ndarray | None:
+        """Where the blocks outside the winner go: back to the model at the event, while the bank is
+        open and "none" (no reorganisation) explains the data best; otherwise they hold."""
+        return self.anchor if (self.open and self.winner == "none") else None
 
+    def start(self, model: LatentModel, belief: Belief, t: int) -> None:
+        r = self.cfg.shadow_rate
+        self.shadows = {"none": _Shadow(model.clone(), None, r, belief)}
+        for name, blocks in self.cfg.hypotheses:
+            self.shadows[name] = _Shadow(model.clone(), blocks, r, belief)
+        self.open = True
+        self.n = 0
+        self.opened_at.append(t)
+        self.anchor = model.get_params().copy()
+
+    def observe(self, y: np.ndarray, u_prev: float, t: int, t_event: int) -> str:
+        if not self.open:
+            return self.winner
+        if t - t_event > self.cfg.window:
+            self.open = False
+            self.shadows = {}
+            return self.winner
         b_ = self.cfg.score_smoothing
         for sh in self.shadows.values():
             m = sh.model
-            if sh.belief is None:
-                b0 = m.initial_belief()
-                C, d = m.observation(b0.mean, t)
-                S = C @ b0.cov @ C.T + m.obs_cov()
-                sh.belief = self._update(m, Predictive(b0.mean, b0.cov, C @ b0.mean + d, S, C), y)
-                continue
-            pred = self._predict(m, sh.belief, u_prev, t - 1)
-            from .models.base import gauss_logpdf
-
+            pred = predict(m, sh.belief, u_prev, t - 1)
             lp, _, maha = gauss_logpdf(y - pred.o_mean, pred.o_cov)
-            sh.score = lp if self.n == 1 else (1 - b_) * sh.score + b_ * lp
+            sh.score = lp if self.n == 0 else (1 - b_) * sh.score + b_ * lp
             st = sh.monitor.observe(lp, maha, len(y))
             if sh.adapter is not None:
                 sh.adapter.step(m, sh.belief, u_prev, y, t - 1, st, sh.active)
-                pred = self._predict(m, sh.belief, u_prev, t - 1)
-            sh.belief = self._update(m, pred, y)
+                pred = predict(m, sh.belief, u_prev, t - 1)
+            sh.belief = update(m, pred, y)
         self.n += 1
         sc = {k: v.score for k, v in self.shadows.items()}
         best = max(sc, key=lambda k: sc[k])
-        open_ = 0 <= t - t_event <= self.cfg.window
-        if open_ and best != self.winner and sc[best] > sc[self.winner] + self.cfg.margin:
+        current = self.winner if self.winner in sc else "none"
+        if best != current and sc[best] > sc[current] + self.cfg.margin:
             rivals = [v for k, v in sc.items() if k not in (best, "none")]
             if best == "none" or not rivals or sc[best] > max(rivals) + self.cfg.separation:
                 self.winner = best

@@ -160,6 +160,12 @@ class BMPC:
             self._set_D(k, np.eye(nx, nz))
         Amat.data = self.slotvalA[self.permA]
         Pmat.data = self.slotvalP[self.permP]
+        self._slots = {
+            "B": np.array(self.slot_B)[:, :, 0],                       # (N, nz)
+            "A": np.array(self.slot_A) if N > 1 else np.zeros((0, nz, nz), int),  # (N-1, nz, nz)
+            "Dhi": np.array(self.slot_Dhi), "Dlo": np.array(self.slot_Dlo),  # (N, nx, nz)
+            "Pz": np.array(self.slot_Pz)[:, self.triu[0], self.triu[1]],   # (N, nz(nz+1)/2)
+        }
         self.prob = osqp.OSQP()
         self.prob.setup(Pmat, self.q, Amat, self.l, self.u, eps_abs=cfg.eps, eps_rel=cfg.eps,
                         max_iter=cfg.max_iter, warm_starting=True, polishing=False, verbose=False)
@@ -189,41 +195,44 @@ class BMPC:
         """trans: N tuples (A_k, B_k, c_k) for k = 0..N-1; decs: N tuples (D_k, e_k, Rx) for z_1..z_N;
         r: (N, nx) physical references for x_1..x_N; beta: (N, nx) tightening."""
         t0 = time.perf_counter()
-        N, nz = self.N, self.nz
-        A0, B0, c0 = trans[0]
-        beq = np.empty(N * nz)
-        beq[0:nz] = A0 @ z0 + c0
-        self._set_A(0, A0, B0)
-        for k in range(1, N):
-            A, B, c = trans[k]
-            self._set_A(k, A, B)
-            beq[k * nz:(k + 1) * nz] = c
-        r_u, r_hi, r_lo, r_s, _ = self.rows
-        self.l[0:N * nz] = beq
-        self.u[0:N * nz] = beq
-        D_changed = False
-        hi = np.empty(N * self.nx)
-        lo = np.empty(N * self.nx)
-        for k in range(N):
-            D, e, _ = decs[k]
-            self._set_D(k, D)
-            hi[k * self.nx:(k + 1) * self.nx] = self.x_max - beta[k] - e
-            lo[k * self.nx:(k + 1) * self.nx] = -self.x_max + beta[k] - e
-            QD = self.Qx @ D
-            H = 2.0 * D.T @ QD
-            ids = self.slot_Pz[k]
-            vals = H[self.triu]
-            if np.any(self.slotvalP[ids[self.triu]] != vals):
-                self.slotvalP[ids[self.triu]] = vals
-                D_changed = True
-            self.q[self.iz(k):self.iz(k) + nz] = 2.0 * QD.T @ (e - r[k])
-        self.u[r_hi:r_lo] = hi
-        self.l[r_lo:r_s] = lo
-        if D_changed:
-            self.prob.update(Px=self.slotvalP[self.permP], Ax=self.slotvalA[self.permA],
-                             q=self.q, l=self.l, u=self.u)
+        N, nz, nx = self.N, self.nz, self.nx
+        sl = self._slots
+        if trans[0] is trans[-1] and all(tr is trans[0] for tr in trans):
+            A, B, c = trans[0]   # time-invariant model over the horizon (linear family)
+            As, Bs, cs = np.broadcast_to(A, (N, nz, nz)), np.broadcast_to(B[:, 0], (N, nz)), np.broadcast_to(c, (N, nz))
         else:
-            self.prob.update(Ax=self.slotvalA[self.permA], q=self.q, l=self.l, u=self.u)
+            As = np.array([tr[0] for tr in trans])
+            Bs = np.array([tr[1][:, 0] for tr in trans])
+            cs = np.array([tr[2] for tr in trans])
+        vA = self.slotvalA
+        vA[sl["B"]] = -Bs
+        vA[sl["A"]] = -As[1:]
+        beq = np.array(cs, dtype=float)
+        beq[0] = As[0] @ z0 + cs[0]
+        r_u, r_hi, r_lo, r_s, _ = self.rows
+        self.l[0:N * nz] = beq.ravel()
+        self.u[0:N * nz] = beq.ravel()
+        if decs[0] is decs[-1] and all(d is decs[0] for d in decs):
+            D, e, _ = decs[0]
+            Ds, es = np.broadcast_to(D, (N, nx, nz)), np.broadcast_to(e, (N, nx))
+        else:
+            Ds = np.array([d[0] for d in decs])
+            es = np.array([d[1] for d in decs])
+        vA[sl["Dhi"]] = Ds
+        vA[sl["Dlo"]] = Ds
+        self.u[r_hi:r_lo] = (self.x_max - beta - es).ravel()
+        self.l[r_lo:r_s] = (-self.x_max + beta - es).ravel()
+        QD = np.einsum("ij,kjz->kiz", self.Qx, Ds)
+        H = 2.0 * np.einsum("kiz,kiw->kzw", Ds, QD)
+        vals = H[:, self.triu[0], self.triu[1]]
+        D_changed = not np.array_equal(self.slotvalP[sl["Pz"]], vals)
+        if D_changed:
+            self.slotvalP[sl["Pz"]] = vals
+        self.q[:N * nz] = (2.0 * np.einsum("kiz,ki->kz", QD, es - r)).ravel()
+        if D_changed:
+            self.prob.update(Px=self.slotvalP[self.permP], Ax=vA[self.permA], q=self.q, l=self.l, u=self.u)
+        else:
+            self.prob.update(Ax=vA[self.permA], q=self.q, l=self.l, u=self.u)
         t1 = time.perf_counter()
         res = self.prob.solve(raise_error=False)
         t2 = time.perf_counter()

@@ -121,7 +121,7 @@ class Controller:
         if acfg is not None and hasattr(model, "adapt_config"):
             acfg = model.adapt_config(acfg)  # a model family may rescale epsilon / the prior for its theta
         self.adapter = Adapter(model, acfg) if (acfg and model.adaptive) else None
-        self.bank = HypothesisBank(model, spec.hypotheses) if (self.adapter and spec.hypotheses) else None
+        self.bank = HypothesisBank(spec.hypotheses) if (self.adapter and spec.hypotheses) else None
         self.hypothesis = "none" if self.bank else None
         self.belief: Belief | None = None
         self.u_prev = 0.0
@@ -150,17 +150,18 @@ class Controller:
         t1 = time.perf_counter()
         alpha = eta = cfi = drift = 0.0
         if self.adapter is not None and self.belief is not None:
-            active = None
+            active, anchor = None, None
             if self.bank is not None:
                 if s.smoothed > self.adapter.cfg.event_threshold:
                     self.adapter.t_event = t - 1
+                    if not self.bank.open:
+                        self.bank.start(m, self.belief, t)
                 self.hypothesis = self.bank.observe(y, self.u_prev, t, self.adapter.t_event)
                 active = self.bank.active()
-            a = self.adapter.step(m, self.belief, self.u_prev, y, t - 1, s, active)
+                anchor = self.bank.target()
+            a = self.adapter.step(m, self.belief, self.u_prev, y, t - 1, s, active, anchor)
             alpha, eta, cfi, drift = a.alpha, a.eta, a.cfi, a.drift
             pred = predict(m, self.belief, self.u_prev, t - 1)   # re-predict under theta[t+1]
-        elif self.bank is not None:
-            self.bank.observe(y, self.u_prev, t)
         t2 = time.perf_counter()
         self.belief = update(m, pred, y)
         b = self.belief

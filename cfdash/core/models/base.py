@@ -15,6 +15,8 @@ from __future__ import annotations
 from abc import ABC, abstractmethod
 from dataclasses import dataclass
 
+import math
+
 import numpy as np
 
 LOG2PI = float(np.log(2.0 * np.pi))
@@ -110,8 +112,26 @@ class LatentModel(ABC):
         return copy.deepcopy(self)
 
 
+def inv_sym(S: np.ndarray) -> np.ndarray:
+    """Inverse of a small SPD matrix (closed form for 2x2: this runs several times per step)."""
+    if S.shape == (2, 2):
+        a, b, d = S[0, 0], S[0, 1], S[1, 1]
+        det = a * d - b * b
+        return np.array([[d, -b], [-b, a]]) / det
+    return np.linalg.inv(S)
+
+
 def gauss_logpdf(e: np.ndarray, S: np.ndarray) -> tuple[float, np.ndarray, float]:
     """log N(e; 0, S), S^{-1} e, and e^T S^{-1} e."""
+    if S.shape == (2, 2):
+        a, b, d = S[0, 0], S[0, 1], S[1, 1]
+        det = a * d - b * b
+        if det <= 0 or a <= 0:
+            raise np.linalg.LinAlgError("predictive covariance is not positive definite")
+        e0, e1 = e[0], e[1]
+        g = np.array([d * e0 - b * e1, a * e1 - b * e0]) / det
+        maha = float(e0 * g[0] + e1 * g[1])
+        return -0.5 * (maha + math.log(det) + 2 * LOG2PI), g, maha
     L = np.linalg.cholesky(S)
     a = np.linalg.solve(L, e)
     maha = float(a @ a)
@@ -135,7 +155,7 @@ def predict(model: LatentModel, b: Belief, u: float, t: int) -> Predictive:
 def update(model: LatentModel, pred: Predictive, y: np.ndarray) -> Belief:
     """EKF measurement update (Joseph form)."""
     C, P, S = pred.C, pred.z_cov, pred.o_cov
-    K = np.linalg.solve(S, C @ P).T
+    K = (inv_sym(S) @ (C @ P)).T
     m = pred.z_mean + K @ (y - pred.o_mean)
     IKC = np.eye(len(m)) - K @ C
     Pn = IKC @ P @ IKC.T + K @ model.obs_cov() @ K.T

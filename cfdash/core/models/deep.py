@@ -91,6 +91,9 @@ class TrainConfig:
             raise ValueError("kl_anneal must be in [0, 1) and kl_start in (0, 1]")
 
 
+DEFAULT_TRAIN = TrainConfig()   # what `pretrained_deep` trains with for a plant it has no checkpoint for
+
+
 def plant_key(scenario: Scenario) -> list[float]:
     """What the nominal-regime model depends on: A, B, C, rho, sigma_w, sigma_v and u_max."""
     k = scenario.plant_key()
@@ -483,7 +486,7 @@ def _load_for(key: tuple[float, ...], scenario_json: str) -> tuple[dict[str, np.
         if np.allclose(meta.get("plant_key", []), key, rtol=0, atol=1e-12) \
                 and len(meta["plant_key"]) == len(key):
             return params, meta
-    cfg = TrainConfig()
+    cfg = DEFAULT_TRAIN
     path = _cache_path(list(key), cfg)
     if path.exists():
         return load_checkpoint(path)

@@ -15,7 +15,7 @@ from functools import lru_cache
 import numpy as np
 
 from ..scenario import Scenario
-from .base import Belief, GradInfo, LatentModel, gauss_logpdf
+from .base import Belief, GradInfo, LatentModel, gauss_logpdf, inv_sym
 
 
 class LinearModel(LatentModel):
@@ -63,7 +63,7 @@ class LinearModel(LatentModel):
     def param_blocks(self) -> dict[str, slice]:
         return {"A": slice(0, 4), "B": slice(4, 6), "C": slice(6, 10)}
 
-    def pred_loglik_grad(self, belief: Belief, u: float, y: np.ndarray, t: int) -> GradInfo:
+    def pred_loglik_grad(self, belief: Belief, u: float, y: np.ndarray, t: int, full: bool = True) -> GradInfo:
         """Exact gradient of log N(y; C(A mu + B u), C (A P A^T + Q) C^T + R) in theta.
 
         With zp = A mu + B u, Sp = A P A^T + Q, S = C Sp C^T + R, e = y - C zp, g = S^-1 e and
@@ -77,20 +77,22 @@ class LinearModel(LatentModel):
         S = C @ Sp @ C.T + self.R
         e = y - C @ zp
         logp, g, _ = gauss_logpdf(e, S)
-        Sinv = np.linalg.inv(S)
+        # Jacobian of the predicted mean m = C (A mu + B u) in theta (row-major vec):
+        # dm/dA_ij = C[:, i] mu_j, dm/dB_i = C[:, i] u, dm/dC_ij = e_i zp_j
+        jac = np.zeros((2, 10))
+        jac[:, 0:4] = np.einsum("ai,j->aij", C, mu).reshape(2, 4)
+        jac[:, 4:6] = C * u
+        jac[0, 6:8] = zp
+        jac[1, 8:10] = zp
+        if not full:
+            return GradInfo(logp, jac.T @ g, jac, S, e)
+        Sinv = inv_sym(S)
         W = 0.5 * (np.outer(g, g) - Sinv)
         CtW = C.T @ W
         gA = np.outer(C.T @ g, mu) + 2.0 * CtW @ C @ A @ P
         gB = (C.T @ g) * u
         gC = np.outer(g, zp) + 2.0 * W @ C @ Sp
         grad = np.concatenate([gA.ravel(), gB.ravel(), gC.ravel()])
-        # Jacobian of the predicted mean m = C (A mu + B u) in theta (row-major vec):
-        jac = np.zeros((2, 10))
-        for i in range(2):
-            for j in range(2):
-                jac[:, 2 * i + j] = C[:, i] * mu[j]   # dA_ij
-                jac[i, 6 + 2 * i + j] = zp[j]         # dC_ij
-            jac[:, 4 + i] = C[:, i] * u               # dB_i
         return GradInfo(logp, grad, jac, S, e)
 
 
