@@ -211,18 +211,25 @@ class _Run:
                 with self.sub_lock:
                     self.subscribers.pop(token, None)
 
-    def set_state(self, state: str, error: str | None = None) -> None:
-        self.state = state
-        if error is not None:
-            self.error = error
+    def set_state(self, state: str, error: str | None = None,
+                  before_publish: Callable[[], None] | None = None) -> None:
+        """Change state, log it in the recording, run `before_publish` (closing the files), tell
+        the subscribers: whoever sees a final state finds the files complete."""
         if state in FINAL:
             self.ended = time.time()
+        if error is not None:
+            self.error = error
+        if state not in FINAL:
+            self.state = state
         if self.recorder is not None:
             try:
                 self.recorder.note(max(self.t - 1, 0), f"state: {state}" + (f" ({error})" if error else ""),
                                    "ERROR" if state == "failed" else "INFO")
             except Exception:  # noqa: BLE001
                 log.exception("run %s: could not log the state change", self.id)
+        if before_publish is not None:
+            before_publish()
+        self.state = state
         self.publish("state", {"id": self.id, "state": state, "t": self.t, "error": self.error})
 
     # --- readers ---
@@ -404,8 +411,7 @@ class _Worker(threading.Thread):
                 r.metrics(fresh_s=0.0)
             except Exception:  # noqa: BLE001
                 log.exception("run %s: metrics failed", r.id)
-            r.set_state(final, error)
-            self.manager._close_files(r)
+            r.set_state(final, error, before_publish=lambda r=r: self.manager._close_files(r, final))
         # anyone still waiting for an answer gets a refusal
         while True:
             try:
@@ -480,7 +486,7 @@ class RunManager:
         run.grpc_port = port
         run.live_url = run.recorder.live_url
 
-    def _close_files(self, run: _Run) -> None:
+    def _close_files(self, run: _Run, state: str | None = None) -> None:
         """Close the recording (footer), the telemetry file, write the summary. Idempotent."""
         rec, run.recorder = run.recorder, None
         if rec is not None:
@@ -495,7 +501,8 @@ class RunManager:
             run.grpc_port = None
         try:
             with open(run.meta_path, "w") as f:
-                f.write(encode({**run.summary(with_metrics=False), "scenario_spec": run.scenario_spec}))
+                f.write(encode({**run.summary(with_metrics=False), "state": state or run.state,
+                                "scenario_spec": run.scenario_spec}))
         except OSError:
             log.exception("run %s: could not write %s", run.id, run.meta_path)
 
@@ -673,5 +680,4 @@ class RunManager:
             runs = list(self._runs.values())
         for r in runs:
             if r.state in ACTIVE:   # a worker that did not stop in time (a long step): close anyway
-                r.set_state("stopped", "service stopped")
-                self._close_files(r)
+                r.set_state("stopped", "service stopped", before_publish=lambda r=r: self._close_files(r, "stopped"))

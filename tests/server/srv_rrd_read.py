@@ -13,7 +13,7 @@ def scalars_by_step(path: str, entity: str) -> dict[int, list[float]]:
             continue
         b = ch.to_record_batch()
         col = next(n for n in b.schema.names if n.endswith("Scalars:scalars"))
-        for s, v in zip(b.column("step").to_pylist(), b.column(col).to_pylist()):
+        for s, v in zip(b.column("step").to_pylist(), b.column(col).to_pylist(), strict=True):
             out[int(s)] = v
     return out
 

@@ -6,11 +6,11 @@ import os
 import subprocess
 import sys
 
+from srv_rrd_read import entity_steps, scalars_by_step, text_logs
+
 from cfdash.core.loop import ClosedLoop
 from cfdash.core.scenario import get_scenario, parse_shift
 from cfdash.telemetry.rerun_sink import RerunSink
-
-from srv_rrd_read import entity_steps, scalars_by_step, text_logs
 
 A1 = [[0.97, 0.08], [-0.12, 0.96]]
 

@@ -260,7 +260,6 @@ def test_sse_replay_with_since_for_a_finished_run(client):
 
 def test_failed_run_is_marked_with_its_error_and_closes_its_recording(tmp_path):
     from cfdash.core.loop import ClosedLoop
-
     from server.manager import _CompositeSink
 
     class Boom:
@@ -288,7 +287,7 @@ def test_failed_run_is_marked_with_its_error_and_closes_its_recording(tmp_path):
         assert len(m.telemetry(rid, 0, 100)) == 25
         with pytest.raises(Exception, match="failed"):
             m.command(rid, "pause")
-        assert m.workers_alive() == 0
+        wait_for(lambda: m.workers_alive() == 0)
     finally:
         m.shutdown()
 
