@@ -309,9 +309,8 @@ SCENARIOS: dict[str, Callable[[], Scenario]] = {
     "abrupt-tight": _paper(
         "abrupt-tight",
         [{"at": T_SHIFT, "target": "A", "to": A2, "profile": "step"}],
-        "Safety-active: abrupt A1 -> A2 at t=300 while tracking amplitude 2.0 in the box |x1|<=2.2, |x2|<=0.6.",
-        reference={"kind": "sine", "amplitude": 2.0, "omega": OMEGA},
-        constraints={"x_max": [2.2, 0.6], "u_max": 2.0}),
+        "Safety-active: abrupt A1 -> A2 at t=300 with the box |x1| <= 1.05 just above the reference peaks.",
+        constraints={"x_max": [0.95, 3.0], "u_max": 2.0}),
 }
 PAPER_SCENARIOS = ("abrupt", "obs-drift", "gradual")
 

@@ -7,7 +7,10 @@ G(x_hat) <= -beta with
     beta_{i,k} = q_{1-delta} sqrt([D_k Sigma_k D_k^T + Rx]_{ii}) + c_i * s_bar,
 
 where Sigma_{k+1} = A_k Sigma_k A_k^T + Q_k (Sigma_0 = current belief covariance), q the standard
-normal quantile, and s_bar the smoothed normalised surprise. The marginal standard deviation is the
+normal quantile, and s_bar the smoothed normalised surprise. The paper's safety requirement is on the
+joint event (x, u) in S with probability 1 - delta; we ask it of the whole planned trajectory, so by
+Boole's inequality each of the 2 nx N half-spaces gets delta / (2 nx N) (q = 3.02 for delta = 0.05,
+nx = 2, N = 10); `joint=False` gives the per-constraint, per-step 1.645. The marginal standard deviation is the
 exact sigma for a single linear constraint; it is never larger than sqrt(lambda_max) (the paper's
 Lemma 1 uses the latter). beta is capped at `cap` * x_max so the tightened box never vanishes.
 """
@@ -37,9 +40,15 @@ class TighteningConfig:
         if not 0.0 < self.cap < 1.0:
             raise ValueError(f"cap must be in (0, 1), got {self.cap}")
 
+    joint: bool = True              # split delta over the 2 nx N half-spaces of the plan (Boole)
+
+    def quantile_for(self, nx: int, horizon: int = 10) -> float:
+        d = self.delta / (2 * nx * horizon) if self.joint else self.delta
+        return NormalDist().inv_cdf(1.0 - d)
+
     @property
     def quantile(self) -> float:
-        return NormalDist().inv_cdf(1.0 - self.delta)
+        return self.quantile_for(2, 10)
 
 
 def propagate_cov(Sigma0: np.ndarray, As: list[np.ndarray], Qs: list[np.ndarray]) -> list[np.ndarray]:
@@ -60,7 +69,7 @@ def tightening(cfg: TighteningConfig | None, x_max: np.ndarray, phys_vars: np.nd
         return np.zeros((N, nx))
     beta = np.zeros((N, nx))
     if cfg.use_covariance:
-        beta += cfg.quantile * np.sqrt(np.maximum(phys_vars, 0.0))
+        beta += cfg.quantile_for(nx, N) * np.sqrt(np.maximum(phys_vars, 0.0))
     if cfg.surprise_gain > 0:
         beta += cfg.surprise_gain * min(max(s_bar, 0.0), cfg.surprise_cap) * x_max[None, :]
     if cfg.fixed_margin > 0:
