@@ -231,7 +231,12 @@ class Panel:
 
     def _build_scene(self) -> None:
         sc = self.server.scene
-        sc.add_grid("/grid", width=8.0, height=8.0, plane="xy", cell_size=0.5, section_size=1.0)
+        # A hand-made grid of line segments: viser's shader grid cost ~3 s of shader work per client
+        # under software WebGL.
+        sc.add_line_segments("/grid/cells", pv.grid_segments(4.0, 0.5), (225, 225, 225), thickness=1,
+                             thickness_units="screen")
+        sc.add_line_segments("/grid/axes", pv.grid_segments(4.0, 4.0), (150, 150, 150), thickness=1.5,
+                             thickness_units="screen")
         z = 0.01
         # The hard box is drawn above the tightened one: where they coincide there is no tightening.
         self.s_box = sc.add_line_segments("/phase/box", pv.box_segments([3, 3], 0.016), (214, 39, 40),
@@ -250,13 +255,18 @@ class Panel:
                                           (44, 160, 44), thickness=2, thickness_units="screen")
         self.s_ref = sc.add_line_segments("/phase/ref", self._cross(0.0, 0.0), (127, 127, 127),
                                           thickness=2, thickness_units="screen")
-        self.s_x = sc.add_icosphere("/phase/x", radius=0.07, color=(31, 119, 180), position=(0, 0, 0.02))
-        self.s_xhat = sc.add_icosphere("/phase/x_hat", radius=0.045, color=(44, 160, 44), position=(0, 0, 0.04))
-        self.s_bx = sc.add_icosphere("/phase/base_x", radius=0.06, color=(255, 127, 14), position=(0, 0, 0.02),
-                                     visible=False)
+        # Markers are one-point clouds moved by `.position`: unlike icospheres (lit, shadowed meshes)
+        # they need no expensive shader compile, which froze software-WebGL clients for ~8 s.
+        self.s_x = self._dot("/phase/x", (31, 119, 180), 0.16, 0.02)
+        self.s_xhat = self._dot("/phase/x_hat", (44, 160, 44), 0.10, 0.04)
+        self.s_bx = self._dot("/phase/base_x", (255, 127, 14), 0.13, 0.03, visible=False)
         self.s_lab1 = sc.add_label("/phase/label_x1", "x1", position=(3.1, 0.0, 0.0), anchor="center-left")
         self.s_lab2 = sc.add_label("/phase/label_x2", "x2", position=(0.0, 3.1, 0.0), anchor="bottom-center")
         self._box_half = (3.0, 3.0)
+
+    def _dot(self, name: str, color: tuple[int, int, int], size: float, z: float, visible: bool = True) -> Any:
+        return self.server.scene.add_point_cloud(name, np.zeros((1, 3)), color, point_size=size,
+                                                 point_shape="circle", position=(0.0, 0.0, z), visible=visible)
 
     @staticmethod
     def _cross(x: float, y: float, d: float = 0.08) -> np.ndarray:

@@ -193,6 +193,16 @@ def ellipse_segments(center: list[float] | np.ndarray, cov: list[list[float]] | 
     return np.stack([p3[:-1], p3[1:]], axis=1)
 
 
+def grid_segments(half: float, step: float, z: float = 0.0) -> np.ndarray:
+    """Lines x = k*step and y = k*step for |k*step| <= half, as segments (M, 2, 3)."""
+    ks = np.arange(-half, half + 1e-9, step)
+    if step >= half:
+        ks = np.array([0.0])
+    v = [[[k, -half, z], [k, half, z]] for k in ks]
+    h = [[[-half, k, z], [half, k, z]] for k in ks]
+    return np.array(v + h, dtype=float)
+
+
 def polyline_segments(xy: np.ndarray | list, z: float = 0.0) -> np.ndarray:
     """Consecutive points (M, 2) as M-1 segments (M-1, 2, 3); a degenerate segment if M < 2."""
     p = np.asarray(xy, dtype=float).reshape(-1, 2)

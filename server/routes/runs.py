@@ -8,12 +8,13 @@ from __future__ import annotations
 
 import asyncio
 import os
+import re
 from collections.abc import AsyncIterator, Iterator
 from typing import Annotated
 
 from fastapi import APIRouter, Header, HTTPException, Query, Response
 from fastapi.responses import StreamingResponse
-from fastapi.sse import EventSourceResponse, ServerSentEvent
+from fastapi.sse import EventSourceResponse, format_sse_event
 
 from cfdash.telemetry.store import encode
 
@@ -95,16 +96,35 @@ def telemetry(run_id: RunIdDep, manager: ManagerDep,
                     headers={"X-Next-Since": str(nxt), "X-Run-T": str(manager.get(run_id)["t"])})
 
 
-@router.get("/runs/{run_id}/stream", response_class=EventSourceResponse, responses=ERRORS)
+KEEPALIVE_S = 15.0
+
+
+def _sse(event: str, data: str, id: str | None = None) -> str:
+    return format_sse_event(data_str=data, event=event, id=id)
+
+
+@router.get("/runs/{run_id}/stream", responses={
+    200: {"description": "Server-Sent Events: `state`, `step` (id = t) and `shift`",
+          "content": {"text/event-stream": {"schema": {"type": "string"}}}}, **ERRORS})
 async def stream(run_id: RunIdDep, manager: ManagerDep,
                  since: Annotated[int | None, Query(ge=0, le=2**62, description="replay the records from this step first")] = None,
                  last_event_id: Annotated[str | None, Header(max_length=30)] = None,
-                 ) -> AsyncIterator[ServerSentEvent]:
+                 ) -> EventSourceResponse:
     """Server-Sent Events: `state` (first, and on every change), `step` (one record per step, id = t)
     and `shift`. Ends after the run's final state. `since` (or a `Last-Event-ID` on reconnection)
-    replays the stored records from that step before the live ones."""
-    if since is None and last_event_id is not None and last_event_id.strip().isdigit():
-        since = int(last_event_id) + 1
+    replays the stored records from that step before the live ones.
+
+    The events are produced by our own generator inside FastAPI's `EventSourceResponse` (not a
+    `yield` endpoint): that keeps subscription, keep-alive and teardown in one place, and a client
+    that goes away mid-stream only ends the generator (its `finally` unsubscribes).
+    """
+    if since is None and last_event_id is not None and re.fullmatch(r"[0-9]{1,18}", last_event_id.strip()):
+        since = int(last_event_id.strip()) + 1
+    return EventSourceResponse(_events(manager, run_id, since),
+                               headers={"Cache-Control": "no-cache", "X-Accel-Buffering": "no"})
+
+
+async def _events(manager, run_id: str, since: int | None) -> AsyncIterator[str]:
     loop = asyncio.get_running_loop()
     q: asyncio.Queue = asyncio.Queue(maxsize=SSE_QUEUE)
 
@@ -116,18 +136,21 @@ async def stream(run_id: RunIdDep, manager: ManagerDep,
     def on_event(event: str, data: dict) -> None:   # worker thread: cheap, hands over to the event loop
         loop.call_soon_threadsafe(put, (event, data))
 
-    unsubscribe = manager.subscribe(run_id, on_event)
+    try:
+        unsubscribe = manager.subscribe(run_id, on_event)
+    except KeyError:   # the run was dropped from the history between the check and now
+        yield _sse("state", encode({"id": run_id, "state": "unknown"}))
+        return
     try:
         info = manager.get(run_id)
-        yield ServerSentEvent(event="state", raw_data=encode(
-            {"id": run_id, "state": info["state"], "t": info["t"], "error": info["error"]}))
+        yield _sse("state", encode({"id": run_id, "state": info["state"], "t": info["t"], "error": info["error"]}))
         last_t = -1
         if since is not None:
             pos = since
             while True:
                 page = await asyncio.to_thread(manager.telemetry_json, run_id, pos, 1000)
                 for line in page:
-                    yield ServerSentEvent(event="step", id=str(pos), raw_data=line)
+                    yield _sse("step", line, str(pos))
                     pos += 1
                 if len(page) < 1000:
                     break
@@ -135,15 +158,19 @@ async def stream(run_id: RunIdDep, manager: ManagerDep,
         if info["state"] in FINAL:
             return
         while True:
-            event, data = await q.get()
+            try:
+                event, data = await asyncio.wait_for(q.get(), KEEPALIVE_S)
+            except TimeoutError:
+                yield ": ping\n\n"
+                continue
             if event == "step":
                 t = data["t"]
                 if t <= last_t:
                     continue
                 last_t = t
-                yield ServerSentEvent(event="step", id=str(t), raw_data=getattr(data, "json", None) or encode(data))
+                yield _sse("step", getattr(data, "json", None) or encode(data), str(t))
             else:
-                yield ServerSentEvent(event=event, raw_data=encode(data))
+                yield _sse(event, encode(data))
                 if event == "state" and data.get("state") in FINAL:
                     return
     finally:
