@@ -26,6 +26,20 @@ def _canvas_signature(page) -> dict:
     }""")
 
 
+def _wait(page, svc: Service, expr: str, timeout: float = 15000) -> None:
+    """page.wait_for_function, failing with what the page and the service showed."""
+    from playwright.sync_api import TimeoutError as PwTimeout
+
+    try:
+        page.wait_for_function(expr, timeout=timeout)
+    except PwTimeout:
+        seen = page.evaluate("""() => ['live-id', 'live-state', 'live-t', 'live-conn', 'start-msg', 'shift-msg',
+            'runs-msg', 'events'].map(i => i + '=' + (document.getElementById(i)?.textContent || '').trim()).join(' | ')""")
+        shot(page, "control_page_failure")
+        raise AssertionError(f"timed out waiting for {expr}\npage: {seen}\njs errors: {page.js_errors}\n"
+                             f"service log:\n{svc.log_tail(3000)}") from None
+
+
 def _wait_state(svc: Service, run_id: str, state: str, timeout: float = 10.0) -> dict:
     with svc.api() as c:
         deadline = time.monotonic() + timeout
@@ -38,8 +52,8 @@ def _wait_state(svc: Service, run_id: str, state: str, timeout: float = 10.0) ->
 
 def test_control_page_start_watch_shift_pause(service: Service, page) -> None:
     page.goto(service.base + "/")
-    page.wait_for_function("document.querySelectorAll('#f-scenario option').length > 3")
-    page.wait_for_function("document.querySelectorAll('#f-controller option').length > 3")
+    _wait(page, service, "document.querySelectorAll('#f-scenario option').length > 3")
+    _wait(page, service, "document.querySelectorAll('#f-controller option').length > 3")
     assert page.locator("#panel-link").get_attribute("href") == service.panel_url
 
     page.select_option("#f-scenario", "abrupt")
@@ -47,12 +61,12 @@ def test_control_page_start_watch_shift_pause(service: Service, page) -> None:
     page.fill("#f-steps", "")
     page.fill("#f-rate", "40")
     page.click("#start-btn")
-    page.wait_for_function("document.getElementById('start-msg').textContent.startsWith('started ')")
+    _wait(page, service, "document.getElementById('start-msg').textContent.startsWith('started ')")
     run_id = page.locator("#start-msg").inner_text().split()[-1]
     assert page.locator(f"#runs tr[data-id='{run_id}']").count() == 1
 
     # t advances in the live header, fed by the SSE stream.
-    page.wait_for_function("Number(document.getElementById('live-t').textContent) > 5", timeout=15000)
+    _wait(page, service, "Number(document.getElementById('live-t').textContent) > 5", 15000)
     t1 = _int_text(page, "#live-t")
     assert page.locator("#live-conn").inner_text() == "open"
     sig1 = _canvas_signature(page)
@@ -66,15 +80,15 @@ def test_control_page_start_watch_shift_pause(service: Service, page) -> None:
     # A refused shift names the field; the run goes on.
     page.fill("#s-body", '{"target": "D", "to": [[1, 0], [0, 1]]}')
     page.click("#shift-btn")
-    page.wait_for_function("document.getElementById('shift-msg').className.includes('err')")
+    _wait(page, service, "document.getElementById('shift-msg').className.includes('err')")
     assert "target" in page.locator("#shift-msg").inner_text()
 
     # A preset shift: accepted with its step, then its SSE event is listed.
     page.select_option("#s-preset", "obs-drift")
     page.click("#shift-btn")
-    page.wait_for_function("document.getElementById('shift-msg').textContent.includes('applies at t=')")
+    _wait(page, service, "document.getElementById('shift-msg').textContent.includes('applies at t=')")
     applies = int(page.locator("#shift-msg").inner_text().rsplit("=", 1)[1])
-    page.wait_for_function("document.getElementById('events').textContent.includes('shift: C exp')")
+    _wait(page, service, "document.getElementById('events').textContent.includes('shift: C exp')")
     assert f"at t={applies}" in page.locator("#events").inner_text()
     with service.api() as c:
         shifts = c.get(f"/runs/{run_id}").json()["shifts"]
@@ -85,7 +99,7 @@ def test_control_page_start_watch_shift_pause(service: Service, page) -> None:
     # Pause from the run list; the API says paused and t stops.
     page.locator(f"#runs tr[data-id='{run_id}'] button[data-action='pause']").click()
     assert _wait_state(service, run_id, "paused")["state"] == "paused"
-    page.wait_for_function("document.getElementById('live-state').textContent === 'paused'")
+    _wait(page, service, "document.getElementById('live-state').textContent === 'paused'")
     time.sleep(0.3)
     tp = _int_text(page, "#live-t")
     time.sleep(0.6)
@@ -93,7 +107,7 @@ def test_control_page_start_watch_shift_pause(service: Service, page) -> None:
     page.wait_for_selector(f"#runs tr[data-id='{run_id}'] button[data-action='resume']")
     page.locator(f"#runs tr[data-id='{run_id}'] button[data-action='resume']").click()
     assert _wait_state(service, run_id, "running")["state"] == "running"
-    page.wait_for_function(f"Number(document.getElementById('live-t').textContent) > {tp + 3}")
+    _wait(page, service, f"Number(document.getElementById('live-t').textContent) > {tp + 3}")
 
     png = shot(page, "control_page")
     st = png_stats(page, png)
@@ -101,5 +115,5 @@ def test_control_page_start_watch_shift_pause(service: Service, page) -> None:
 
     page.locator(f"#runs tr[data-id='{run_id}'] button[data-action='stop']").click()
     assert _wait_state(service, run_id, "stopped")["state"] == "stopped"
-    page.wait_for_function("document.getElementById('events').textContent.includes('state: stopped')")
+    _wait(page, service, "document.getElementById('events').textContent.includes('state: stopped')")
     assert page.js_errors == []
