@@ -183,7 +183,9 @@ def safety(path: str, sc: Scenario, tr: Traces, ctrls: tuple[str, ...] = ("cf",)
                        label=f"tightened bound ({LABELS[c]})")
         a.axhline(sc.x_max[i], color="r", lw=1.4, label=f"$x_{{max,{i + 1}}}$ = {sc.x_max[i]:g}")
         mark_shift(a, sc)
-        a.set_ylim(0, 1.12 * sc.x_max[i])
+        # never clip a violation: the axis reaches the highest 95th-percentile excursion
+        peak = max(float(np.percentile(np.abs(tr[c][f"x{i + 1}"]), BAND[1], axis=0).max()) for c in ctrls)
+        a.set_ylim(0, max(1.12 * sc.x_max[i], 1.05 * peak))
         a.set_ylabel(f"$|x_{i + 1}|$")
         _legend(a, loc="lower left", ncol=3)
     return _finish(fig, ax, path, title, sc, n)
@@ -196,12 +198,16 @@ def compare(path: str, sc: Scenario, tr: Traces, ctrls: tuple[str, ...], title: 
     t = _t(tr[ctrls[0]])
     ax[0].plot(t, tr[ctrls[0]]["r"][0], color="k", ls=":", lw=1.0, label="$r_t$")
     n = 0
-    for c in ctrls:
+    for j, c in enumerate(ctrls):
         d = tr[c]
         n = d["x1"].shape[0]
         ls = STYLES.get(c, "-")
-        ax[0].plot(t, d["x1"].mean(axis=0), color=COLORS[c], lw=1.0, label=LABELS[c], ls=ls)
-        band(ax[1], t, rolling_rmse(d["x1"] - d["r"]), COLORS[c], LABELS[c], alpha=0.15, ls=ls)
+        label = LABELS[c]
+        same = [o for o in ctrls[:j] if np.allclose(tr[o]["x1"], d["x1"], rtol=0, atol=1e-9)]
+        if same:  # e.g. robust = nominal when the margin is never active: say so, the curves coincide
+            label += f" (= {LABELS[same[0]]})"
+        ax[0].plot(t, d["x1"].mean(axis=0), color=COLORS[c], lw=1.0, label=label, ls=ls)
+        band(ax[1], t, rolling_rmse(d["x1"] - d["r"]), COLORS[c], label, alpha=0.15, ls=ls)
     ax[0].set_ylabel("$x_1$ (mean)")
     ax[1].set_ylabel(f"RMSE($x_1 - r$), last {ROLL} steps")
     ax[1].set_ylim(bottom=0)

@@ -485,7 +485,12 @@ def main(args: argparse.Namespace) -> int:
     out = os.path.abspath(args.out)
     os.makedirs(out, exist_ok=True)
     scenarios = {n: shorten(get_scenario(n), args.steps) for n in TABLE_SCENARIOS}
-    if args.replot:
+    if args.replot:  # with the scenarios as they were when the traces were made
+        from ..core.scenario import parse_scenario
+
+        with open(os.path.join(out, "results.json")) as f:
+            specs = json.load(f)["scenario_specs"]
+        scenarios = {n: parse_scenario(d) for n, d in specs.items()}
         paths = figures.make_all(out, scenarios, figures.load_traces(os.path.join(out, "traces.npz")))
         log.info("redrew %d figures in %s", len(paths), out)
         return 0
@@ -521,7 +526,7 @@ def main(args: argparse.Namespace) -> int:
             "runs": len(jobs), "wall_s": wall, "steps": args.steps, "delta": DELTA, "command": cmd,
             "generated": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
             "machine": f"{platform.machine()} {os.cpu_count()} cores, Python {platform.python_version()}"}
-    res = {"meta": meta, "scenarios": agg, "ablation": ablation_table(agg), "claims": cl,
+    res = {"meta": meta, "scenario_specs": {n: sc.to_dict() for n, sc in scenarios.items()}, "scenarios": agg, "ablation": ablation_table(agg), "claims": cl,
            "figures": fig_paths, "rrd": rrd}
     with open(os.path.join(out, "results.json"), "w") as f:
         json.dump(res, f, indent=1, default=_json_default)
