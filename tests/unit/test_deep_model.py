@@ -12,7 +12,8 @@ from cfdash.core.models import deep
 from cfdash.core.models.base import Belief, gauss_logpdf, predict
 from cfdash.core.scenario import get_scenario, parse_scenario
 
-TINY = deep.TrainConfig(epochs=4, n_traj=1, traj_steps=800, window=16, stride=8, batch=16, hidden=16)
+TINY = deep.TrainConfig(epochs=4, n_traj=1, traj_steps=800, window=16, stride=8, batch=16, hidden=16,
+                        noise_iters=50, encoder_epochs=2)
 
 
 @pytest.fixture(scope="module")
@@ -34,9 +35,20 @@ def _belief() -> Belief:
 # ------------------------------------------------------------------------------------- training
 def test_elbo_improves_on_a_short_training_run(tiny_trained):
     _, meta, hist = tiny_trained
-    assert hist[0]["epoch"] == 0 and len(hist) == TINY.epochs + 1
-    assert meta["elbo_heldout_final"] > meta["elbo_heldout_initial"] + 0.5
+    assert hist[0]["epoch"] == 0 and len(hist) == TINY.epochs + 2 + TINY.encoder_epochs
+    assert meta["elbo_heldout_svi"] > meta["elbo_heldout_initial"] + 0.5
     assert np.isfinite([h["elbo_heldout"] for h in hist]).all()
+    # the encoder-only stage never lowers the bound below where the noise stage left it
+    noise_at = next(h["elbo_heldout"] for h in hist if h.get("stage") == "noise")
+    assert meta["elbo_heldout_final"] >= noise_at - 0.05
+
+
+def test_noise_stage_moves_the_split_towards_the_plant(tiny_trained):
+    _, meta, _ = tiny_trained
+    n = meta["noise_calibration"]
+    r_true = 0.02 ** 2
+    assert abs(np.mean(n["after"]["R"]) - r_true) < abs(np.mean(n["before"]["R"]) - r_true)
+    assert np.mean(n["after"]["Q"]) < np.mean(n["before"]["Q"])
 
 
 def test_training_is_deterministic_for_a_seed(tiny_trained):

@@ -17,6 +17,9 @@ Offline (`train_deep`, torch, float64): maximise the filtering ELBO on nominal-r
 
 with reparameterised samples of z, the physical state x supervising the decoder, and KL annealing
 (beta_k ramps 0.1 -> 1). The linear skips start at the least-squares fit and the MLP outputs at 0.
+Stage 2 fits the two noise heads on the physical states (the filtering ELBO leaves the split
+between process and observation noise unidentified, see `_calibrate_noise`); stage 3 refits only
+the encoder q to the final generative model, so the reported ELBO is again a tight bound.
 
 Online (`DeepModel`, numpy only): the EKF of models/base.py runs on exact local linearisations. A
 ReLU MLP is piecewise linear, so its Jacobian is W3 diag(mask2) W2 diag(mask1) W1, batched over the
@@ -70,6 +73,8 @@ class TrainConfig:
     lr_final: float = 3e-4
     kl_start: float = 0.1
     kl_anneal: float = 0.3      # fraction of the iterations over which beta ramps to 1
+    noise_iters: int = 300      # stage 2: noise heads fitted on the physical states (0: off)
+    encoder_epochs: int = 20    # stage 3: q refitted to the final generative model
     u_frac: float = 0.9         # exciting input levels uniform in +-u_frac u_max
     seed: int = 0
 
@@ -87,6 +92,9 @@ class TrainConfig:
             raise ValueError(f"stride must be >= 1, got {self.stride}")
         if not 0 < self.lr_final <= self.lr:
             raise ValueError(f"need 0 < lr_final <= lr, got {self.lr_final}, {self.lr}")
+        if self.noise_iters < 0 or self.encoder_epochs < 0:
+            raise ValueError(f"noise_iters and encoder_epochs must be >= 0, got {self.noise_iters}, "
+                             f"{self.encoder_epochs}")
         if not 0.0 <= self.kl_anneal < 1.0 or not 0.0 < self.kl_start <= 1.0:
             raise ValueError("kl_anneal must be in [0, 1) and kl_start in (0, 1]")
 
@@ -546,6 +554,50 @@ def _pred0(model, b, C, d):
 
 
 # -------------------------------------------------------------------------------- SVI training
+def _calibrate_noise(torch, trans, obs, dec, X, Ob, U, iters: int, lr: float) -> dict:
+    """Stage 2: fit the variance outputs of transition and observation on the physical states.
+
+    The filtering ELBO does not identify the split of the one-step variance between process and
+    observation noise: its encoder sees o_t but not the future, so q follows the observations and
+    the fit inflates Q and shrinks R (here Q ~ 5x, R ~ 0.4x the plant's) with the total, and so the
+    one-step calibration, unchanged. An EKF on such a model trusts y too much and absorbs a model
+    error into the state instead of into the innovation the adaptation learns from. With the
+    physical state x offline, z*(x) = g^-1(x) (decoder inverse, fixed point) is a supervised latent
+    and maximum likelihood of z*(x') | z*(x), u and o | z*(x) over the lv rows of both heads (means
+    held) identifies each noise. Returns the mean variances before and after.
+    """
+    with torch.no_grad():
+        Xf = X.reshape(-1, X.shape[-1])
+        z = Xf @ torch.linalg.pinv(dec.K).T
+        Kinv = torch.linalg.pinv(dec.K)
+        for _ in range(30):
+            md, _ = dec(z)
+            z = z - (md - Xf) @ Kinv.T
+        Z = z.reshape(X.shape[0], X.shape[1], -1)
+        a = torch.cat([Z[:, :-1], U[..., None]], dim=-1)
+        zn, za, oo = Z[:, 1:], a, Ob
+
+    def stats():
+        with torch.no_grad():
+            return {"Q": torch.exp(trans(za)[1]).mean((0, 1)).tolist(), "R": torch.exp(obs(Z)[1]).mean((0, 1)).tolist()}
+
+    before = stats()
+    ps = [trans.l3.weight, trans.l3.bias, obs.l3.weight, obs.l3.bias]
+    opt = torch.optim.Adam(ps, lr=lr)
+    for _ in range(iters):
+        opt.zero_grad()
+        mf, lvf = trans(za)
+        mo, lvo = obs(Z)
+        nll = 0.5 * (((zn - mf.detach()) ** 2) / torch.exp(lvf) + lvf).sum(-1).mean() \
+            + 0.5 * (((oo - mo.detach()) ** 2) / torch.exp(lvo) + lvo).sum(-1).mean()
+        nll.backward()
+        for h in (trans, obs):      # only the lv rows move: the means stay the ELBO's
+            h.l3.weight.grad[:h.dm] = 0.0
+            h.l3.bias.grad[:h.dm] = 0.0
+        opt.step()
+    return {"before": before, "after": stats(), "iters": iters}
+
+
 def simulate_exciting(scenario: Scenario, steps: int, seed: int, u_frac: float):
     """The base plant (no shifts) under a random multi-level input, levels uniform in +-u_frac u_max
     held 1-20 steps (the generator of linear.simulate_nominal, with the amplitude owned here so the
@@ -667,6 +719,7 @@ def _train(torch, scenario, cfg, progress, history, fit_linear):
     nwin = Ot.shape[0]
     iters_per_epoch = max(1, nwin // cfg.batch)
     total = cfg.epochs * iters_per_epoch
+    bar_total = (cfg.epochs + cfg.encoder_epochs) * iters_per_epoch
     opt = torch.optim.Adam(params, lr=cfg.lr)
     sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=total, eta_min=cfg.lr_final)
 
@@ -707,7 +760,7 @@ def _train(torch, scenario, cfg, progress, history, fit_linear):
     t0 = time.time()
     e0 = held_elbo()
     hist.append({"epoch": 0, "elbo_train": None, "elbo_heldout": e0})
-    bar = tqdm(total=total, desc="train deep SSSM", file=sys.stderr, disable=not progress, leave=False)
+    bar = tqdm(total=bar_total, desc="train deep SSSM", file=sys.stderr, disable=not progress, leave=False)
     it = 0
     for ep in range(1, cfg.epochs + 1):
         perm = rng.permutation(nwin)
@@ -728,6 +781,25 @@ def _train(torch, scenario, cfg, progress, history, fit_linear):
         eh = held_elbo()
         hist.append({"epoch": ep, "elbo_train": acc / iters_per_epoch, "elbo_heldout": eh})
         bar.set_postfix(elbo=f"{acc / iters_per_epoch:.3f}", heldout=f"{eh:.3f}")
+    noise = _calibrate_noise(torch, trans, obs, dec, Xt, Ot, Ut, cfg.noise_iters, lr=cfg.lr) \
+        if cfg.noise_iters > 0 else {}
+    # stage 3: the generative model is final; refit only the variational family q to it (beta = 1)
+    hist.append({"epoch": cfg.epochs, "stage": "noise", "elbo_train": None, "elbo_heldout": held_elbo()})
+    qparams = list(enc.parameters()) + [enc0_K, enc0_lv]
+    qopt = torch.optim.Adam(qparams, lr=cfg.lr_final * 3)
+    for ep in range(1, cfg.encoder_epochs + 1):
+        perm = rng.permutation(nwin)
+        acc = 0.0
+        for b in range(iters_per_epoch):
+            idx = torch.as_tensor(perm[b * cfg.batch:(b + 1) * cfg.batch])
+            qopt.zero_grad()
+            loss_elbo, _, _ = elbo(Ot[idx], Xt[idx], Ut[idx], 1.0, g)
+            (-loss_elbo).backward()
+            qopt.step()
+            acc += float(loss_elbo.detach())
+            bar.update(1)
+        hist.append({"epoch": cfg.epochs + ep, "stage": "encoder", "elbo_train": acc / iters_per_epoch,
+                     "elbo_heldout": held_elbo()})
     bar.close()
     out: dict[str, np.ndarray] = {}
     for name, h in heads.items():
@@ -742,7 +814,8 @@ def _train(torch, scenario, cfg, progress, history, fit_linear):
     out["enc0.lv"] = enc0_lv.detach().numpy().copy()
     meta = {"nz": nz, "hidden": H, "plant_key": plant_key(scenario), "train": asdict(cfg),
             "train_seconds": round(time.time() - t0, 1), "elbo_heldout_initial": e0,
-            "elbo_heldout_final": hist[-1]["elbo_heldout"], "history": hist}
+            "elbo_heldout_svi": hist[cfg.epochs]["elbo_heldout"], "elbo_heldout_final": hist[-1]["elbo_heldout"],
+            "noise_calibration": noise, "history": hist}
     model = DeepModel(out, meta)
     meta["calibration"] = {"deep": one_step_calibration(model, held.x, held.y, held.u),
                            "linear": one_step_calibration(lin, held.x, held.y, held.u)}

@@ -47,6 +47,7 @@ def main(args: argparse.Namespace) -> int:
     save_checkpoint(args.out, params, meta)
     cal = meta["calibration"]
     print(f"trained in {meta['train_seconds']} s; held-out ELBO/step {meta['elbo_heldout_initial']:.3f} -> "
+          f"{meta['elbo_heldout_svi']:.3f} (SVI) -> "
           f"{meta['elbo_heldout_final']:.3f}", file=sys.stderr)
     for fam in ("deep", "linear"):
         c = cal[fam]
