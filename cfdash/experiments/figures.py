@@ -19,6 +19,14 @@ COLORS = {"cf": "#1f77b4", "nominal": "#d62728", "robust": "#2ca02c", "fixed": "
           "oracle": "#7f7f7f", "cf-no-ratelimit": "#ff7f0e", "cf-no-tightening": "#8c564b"}
 LABELS = {"cf": "CF (full)", "nominal": "nominal MPC", "robust": "robust MPC", "fixed": "fixed model",
           "oracle": "oracle", "cf-no-ratelimit": "cf-no-ratelimit", "cf-no-tightening": "cf-no-tightening"}
+def _color(c: str) -> str:
+    return COLORS.get(c, "#bcbd22")
+
+
+def _label(c: str) -> str:
+    return LABELS.get(c, c)
+
+
 STYLES = {"robust": "--", "fixed": "-.", "cf-no-tightening": (0, (1, 1)), "oracle": (0, (3, 1, 1, 1))}
 ROLL = 50  # window (steps) of the rolling tracking RMSE in the comparison figures
 BAND = (5, 95)
@@ -97,12 +105,12 @@ def tracking(path: str, sc: Scenario, tr: Traces, ctrl: str = "cf") -> str:
     t = _t(d)
     fig, ax = plt.subplots(2, 1, figsize=(8.6, 4.6), sharex=True)
     ax[0].plot(t, d["r"][0], color="k", ls=":", lw=1.0, label="reference $r_t$")
-    band(ax[0], t, d["x1"], COLORS[ctrl], f"$x_1$ ({LABELS[ctrl]})")
+    band(ax[0], t, d["x1"], _color(ctrl), f"$x_1$ ({_label(ctrl)})")
     mark_shift(ax[0], sc)
     ax[0].set_ylabel("$x_1$")
     _legend(ax[0], loc="lower left")
     ax[1].axhline(0, color="k", ls=":", lw=1.0, label="reference 0")
-    band(ax[1], t, d["x2"], COLORS[ctrl], f"$x_2$ ({LABELS[ctrl]})")
+    band(ax[1], t, d["x2"], _color(ctrl), f"$x_2$ ({_label(ctrl)})")
     mark_shift(ax[1], sc)
     ax[1].set_ylabel("$x_2$")
     _legend(ax[1], loc="lower left")
@@ -114,7 +122,7 @@ def control(path: str, sc: Scenario, tr: Traces, ctrl: str = "cf") -> str:
     d = tr[ctrl]
     t = _t(d)
     fig, ax = plt.subplots(figsize=(8.6, 3.2))
-    band(ax, t, d["u"], COLORS[ctrl], f"$u_t$ ({LABELS[ctrl]})")
+    band(ax, t, d["u"], _color(ctrl), f"$u_t$ ({_label(ctrl)})")
     for s in (1, -1):
         ax.axhline(s * sc.u_max, color="r", lw=1.2, label="$\\pm u_{max}$" if s == 1 else None)
     mark_shift(ax, sc)
@@ -131,14 +139,14 @@ def surprise(path: str, sc: Scenario, tr: Traces, ctrl: str = "cf", with_cfi: bo
     t = _t(d)
     rows = 4 if with_cfi else 3
     fig, ax = plt.subplots(rows, 1, figsize=(8.6, 1.9 * rows + 0.6), sharex=True)
-    band(ax[0], t, d["s_raw"], COLORS[ctrl], "$S_t = -\\log p_\\theta(o_{t+1}|z_t,u_t)$")
+    band(ax[0], t, d["s_raw"], _color(ctrl), "$S_t = -\\log p_\\theta(o_{t+1}|z_t,u_t)$")
     ax[0].set_ylabel("$S_t$")
     band(ax[1], t, d["s_norm"], "#17becf", "normalised surprise $\\tilde S_t \\geq 0$")
     ax[1].set_ylabel("$\\tilde S_t$")
     band(ax[2], t, d["alpha"], "#e377c2", "step size $\\alpha_t$")
     ax[2].set_ylabel("$\\alpha_t$")
     if with_cfi:
-        band(ax[3], t, d["cfi"], COLORS[ctrl], "CFI$_t$")
+        band(ax[3], t, d["cfi"], _color(ctrl), "CFI$_t$")
         ax[3].axhline(1.0, color="r", lw=1.0, ls="-", label="bound CFI = 1")
         ax[3].set_ylabel("CFI$_t$")
         ax[3].set_ylim(-0.05, 1.15)
@@ -146,7 +154,7 @@ def surprise(path: str, sc: Scenario, tr: Traces, ctrl: str = "cf", with_cfi: bo
         mark_shift(a, sc)
         _legend(a, loc="upper left")
     title = "Surprise and bounded learning" if with_cfi else "Surprise $S_t$ and step size $\\alpha_t$"
-    return _finish(fig, ax, path, f"{title} ({LABELS[ctrl]})", sc, d["s_raw"].shape[0])
+    return _finish(fig, ax, path, f"{title} ({_label(ctrl)})", sc, d["s_raw"].shape[0])
 
 
 def cfi(path: str, sc: Scenario, tr: Traces, ctrls: tuple[str, ...] = ("cf",)) -> str:
@@ -155,7 +163,7 @@ def cfi(path: str, sc: Scenario, tr: Traces, ctrls: tuple[str, ...] = ("cf",)) -
     n = 0
     for c in ctrls:
         d = tr[c]
-        band(ax, _t(d), d["cfi"], COLORS[c], f"CFI$_t$ ({LABELS[c]})")
+        band(ax, _t(d), d["cfi"], _color(c), f"CFI$_t$ ({_label(c)})")
         n = d["cfi"].shape[0]
     ax.axhline(1.0, color="r", lw=1.0, label="rate limit CFI = 1")
     mark_shift(ax, sc)
@@ -177,10 +185,10 @@ def safety(path: str, sc: Scenario, tr: Traces, ctrls: tuple[str, ...] = ("cf",)
             d = tr[c]
             t = _t(d)
             n = d["x1"].shape[0]
-            band(a, t, np.abs(d[f"x{i + 1}"]), COLORS[c], f"$|x_{i + 1}|$ ({LABELS[c]})", ls=STYLES.get(c, "-"))
+            band(a, t, np.abs(d[f"x{i + 1}"]), _color(c), f"$|x_{i + 1}|$ ({_label(c)})", ls=STYLES.get(c, "-"))
             if np.any(d[f"xt{i + 1}"] < sc.x_max[i] - 1e-9):
-                a.plot(t, d[f"xt{i + 1}"].mean(axis=0), color=COLORS[c], ls="--", lw=0.9,
-                       label=f"tightened bound ({LABELS[c]})")
+                a.plot(t, d[f"xt{i + 1}"].mean(axis=0), color=_color(c), ls="--", lw=0.9,
+                       label=f"tightened bound ({_label(c)})")
         a.axhline(sc.x_max[i], color="r", lw=1.4, label=f"$x_{{max,{i + 1}}}$ = {sc.x_max[i]:g}")
         mark_shift(a, sc)
         # never clip a violation: the axis reaches the highest 95th-percentile excursion
@@ -202,12 +210,12 @@ def compare(path: str, sc: Scenario, tr: Traces, ctrls: tuple[str, ...], title: 
         d = tr[c]
         n = d["x1"].shape[0]
         ls = STYLES.get(c, "-")
-        label = LABELS[c]
+        label = _label(c)
         same = [o for o in ctrls[:j] if np.allclose(tr[o]["x1"], d["x1"], rtol=0, atol=1e-9)]
         if same:  # e.g. robust = nominal when the margin is never active: say so, the curves coincide
-            label += f" (= {LABELS[same[0]]})"
-        ax[0].plot(t, d["x1"].mean(axis=0), color=COLORS[c], lw=1.0, label=label, ls=ls)
-        band(ax[1], t, rolling_rmse(d["x1"] - d["r"]), COLORS[c], label, alpha=0.15, ls=ls)
+            label += f" (= {_label(same[0])})"
+        ax[0].plot(t, d["x1"].mean(axis=0), color=_color(c), lw=1.0, label=label, ls=ls)
+        band(ax[1], t, rolling_rmse(d["x1"] - d["r"]), _color(c), label, alpha=0.15, ls=ls)
     ax[0].set_ylabel("$x_1$ (mean)")
     ax[1].set_ylabel(f"RMSE($x_1 - r$), last {ROLL} steps")
     ax[1].set_ylim(bottom=0)
