@@ -178,6 +178,16 @@ def _has(agg: dict, scn: str, *ctrls: str) -> bool:
     return scn in agg and all(c in agg[scn]["controllers"] for c in ctrls)
 
 
+def _identical(agg: dict, scn: str, a: str, b: str, cols: tuple[str, ...] = ("rmse_x1_pre", "rmse_x1_transient",
+               "rmse_x1_post", "rmse_x2_post", "max_abs_x1", "max_abs_x2")) -> bool:
+    """Both controllers produced the same trajectories (to 1e-9 in these metrics) in every seed."""
+    for col in cols:
+        for x, y in zip(_vals(agg, scn, a, col), _vals(agg, scn, b, col), strict=True):
+            if (x is None) != (y is None) or (x is not None and abs(x - y) > 1e-9):
+                return False
+    return True
+
+
 def _ci_txt(iv) -> str:
     return f"{_f(iv.mean)} [{_f(iv.lo)}, {_f(iv.hi)}]"
 
@@ -234,9 +244,10 @@ def claims(agg: dict, traces: dict) -> list[dict]:
         dm = paired_diff_ci(_vals(agg, scn, "robust", "rmse_x1_post"), _vals(agg, scn, "nominal", "rmse_x1_post"))
         v = "holds" if viol == 0 and d.lo is not None and d.lo > 0 else (
             "inconclusive" if viol == 0 and d.hi is not None and d.hi >= 0 else "does not hold")
+        margin = ("margin never active: robust = nominal in every seed" if _identical(agg, scn, "robust", "nominal")
+                  else f"robust - nominal (cost of the margin) {_ci_txt(dm)}")
         out.append(_claim("C3", "Robust MPC stays feasible but is conservative", scn, v,
-                          f"robust violations {viol}; robust - cf post RMSE x1 {_ci_txt(d)}; "
-                          f"robust - nominal (cost of the margin) {_ci_txt(dm)}",
+                          f"robust violations {viol}; robust - cf post RMSE x1 {_ci_txt(d)}; {margin}",
                           "holds iff robust has 0 violations and the paired CI of (robust - cf) rmse_x1_post is > 0"))
     # C4 / C5 / C6 CFI: bounded, localised, E[CFI] <= 1
     for scn in PAPER:
@@ -313,6 +324,8 @@ def claims(agg: dict, traces: dict) -> list[dict]:
                 better &= d.hi is not None and d.hi < 0
             va, vc = sum(_vals(agg, scn, abl, "violations")), sum(_vals(agg, scn, "cf", "violations"))
             parts.append(f"violations {va} vs cf {vc}")
+            if _identical(agg, scn, abl, "cf"):
+                parts.insert(0, "identical to cf in every seed (the removed mechanism never acted)")
             degraded |= va > vc
             hits.append(degraded)
             v = "holds" if degraded else ("does not hold (better than cf)" if better and va <= vc else "does not hold")

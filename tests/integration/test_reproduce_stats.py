@@ -120,6 +120,9 @@ def test_claim_rules_follow_the_numbers():
     assert by[("ratelimit", "abrupt")] == "holds" and by[("ratelimit", "gradual")] == "does not hold"
     assert by[("tightening", "abrupt")] == "does not hold" and by[("tightening", "gradual")] == "holds"
     assert by[("ratelimit", "all")] == "partly"
+    meas = {(c["claim"].split()[1], c["scenario"]): c["measured"] for c in abl}
+    assert meas[("tightening", "abrupt")].startswith("identical to cf")   # same rows as cf
+    assert not meas[("ratelimit", "abrupt")].startswith("identical")
     assert {c["verdict"] for c in cl} <= {"holds", "does not hold", "inconclusive", "partly",
                                           "does not hold (better than cf)"}
 
