@@ -45,6 +45,7 @@ SPEC_KEYS = {"scenario", "scenario_spec", "controller", "model", "seed", "steps"
 MAX_RATE_HZ = 10_000.0
 MAX_STEPS = 100_000_000
 COMMAND_TIMEOUT_S = 10.0
+MAX_LAG_S = 1.0
 
 Callback = Callable[[str, dict], None]
 
@@ -392,13 +393,13 @@ class _Worker(threading.Thread):
                     break
                 self._step_all()
                 if period:
+                    # Keep the average pace: a late step is caught up by the next ones, unless the
+                    # backlog exceeds MAX_LAG_S (a long stall): then the schedule restarts from now.
                     self._next += period
                     now = time.monotonic()
-                    if self._next < now - period:   # fell behind (slow step): do not burst to catch up
+                    if self._next < now - MAX_LAG_S:
                         self._next = now
                     self._wait(self._next)
-                else:
-                    time.sleep(0)   # let the HTTP threads have the GIL between steps
         except Exception as e:  # noqa: BLE001 - a crash marks the run failed, never the service
             final, error = "failed", f"{type(e).__name__}: {e}"
             log.exception("run %s failed", self.runs[0].id)

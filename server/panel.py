@@ -154,6 +154,8 @@ class Panel:
         self._programmatic = False
         self._msg = ""
         self._info: dict = {}
+        self._base_ctl = ""
+        self._final_info = False
         self._dirty = True
         self._last_version: tuple = ()
         self._last_runlist = 0.0
@@ -259,7 +261,7 @@ class Panel:
         # they need no expensive shader compile, which froze software-WebGL clients for ~8 s.
         self.s_x = self._dot("/phase/x", (31, 119, 180), 0.16, 0.02)
         self.s_xhat = self._dot("/phase/x_hat", (44, 160, 44), 0.10, 0.04)
-        self.s_bx = self._dot("/phase/base_x", (255, 127, 14), 0.13, 0.03, visible=False)
+        self.s_bx = self._dot("/phase/base_x", (255, 127, 14), 0.13, 0.012, visible=False)
         self.s_lab1 = sc.add_label("/phase/label_x1", "x1", position=(3.1, 0.0, 0.0), anchor="center-left")
         self.s_lab2 = sc.add_label("/phase/label_x2", "x2", position=(0.0, 3.1, 0.0), anchor="bottom-center")
         self._box_half = (3.0, 3.0)
@@ -311,7 +313,10 @@ class Panel:
         except Exception as e:     # refused input or a finished run: show it, never crash
             self._say(f"**{name} refused:** {e}")
             return None
-        self._say(f"{name}: {out}" if name != "shift" else f"shift applies at t={_applies_at(out)}")
+        if name == "shift":
+            self._say(f"shift applies at t={_applies_at(out)}")
+        else:
+            self._say(f"{name}: {out.get('state', out) if isinstance(out, dict) else out}")
         return out
 
     def _shift_at(self) -> dict:
@@ -379,6 +384,13 @@ class Panel:
                 self.h_msg.content = getattr(self, "_msg", "")
                 self._dirty = False
             return
+        if self.feed.state in ("finished", "stopped", "failed") and not self._final_info:
+            self._final_info = True     # once: the final metrics and error for the status line
+            try:
+                self._info = self.manager.get(self.feed.run_id)
+            except Exception as e:
+                log.debug("panel: final info for %s: %s", self.feed.run_id, e)
+            self._dirty = True
         recs, shifts, ver = self.feed.snapshot(int(self.h_window.value))
         bver = -1
         base_recs: list[dict] = []
@@ -441,13 +453,16 @@ class Panel:
             self.feed = _Feed(self.manager, run_id, info)
             pair = info.get("paired_with")
             if pair:
-                self.base = _Feed(self.manager, pair, self.manager.get(pair))
+                binfo = self.manager.get(pair)
+                self.base = _Feed(self.manager, pair, binfo)
+                self._base_ctl = binfo.get("controller", "")
         except Exception as e:
             self._say(f"**cannot watch {run_id}:** {e}")
             self._wanted = None
             self._user_chose_none = True
             return
         self._info = info
+        self._final_info = False
         self._show_compare(self.base is not None)
         xm = (info.get("x_max") or None)
         if xm:
@@ -495,7 +510,7 @@ class Panel:
             self.s_trail.visible = False
         if base_recs and self.base is not None:
             b = base_recs[-1]
-            self.s_bx.position = (b["x"][0], b["x"][1], 0.02)
+            self.s_bx.position = (b["x"][0], b["x"][1], 0.012)
             bplan = (b.get("plan") or {}).get("x")
             if bplan:
                 self.s_bplan.points = pv.polyline_segments([b["x_hat"][:2]] + list(bplan), 0.011)
@@ -510,11 +525,17 @@ class Panel:
         head = (f"**{f.run_id}** · {info.get('controller', '')} · {_sc_name(info)} · seed {info.get('seed', '')}"
                 f" · **{f.state}**")
         if self.base is not None:
-            head += f"  \nbaseline **{self.base.run_id}** ({self.base.state})"
+            head += f"  \npaired (lockstep, orange) **{self.base.run_id}** · {self._base_ctl} ({self.base.state})"
         if recs:
             r = recs[-1]
             head += (f"  \nt = {r['t']} · S_norm {r['surprise_norm']:.2f} · CFI {r['cfi']:.2f} · "
                      f"QP {r['qp_status']} ({r['qp_iters']} it){' · FALLBACK' if r.get('fallback') else ''}")
+        m = info.get("metrics") if f.state in ("finished", "stopped", "failed") else None
+        if isinstance(m, dict):
+            head += "  \n" + " · ".join(f"{k} {_fmt(m.get(k))}" for k in
+                                       ("rmse_x1_post", "violations", "cfi_max", "recovery_steps", "qp_failures"))
+        if info.get("error"):
+            head += f"  \n**error:** {info['error']}"
         if f.events:
             head += "  \n" + "  \n".join(list(f.events)[-3:])
         if self.api_base_url:
@@ -538,6 +559,10 @@ def _newest_primary(runs: list[dict]) -> str:
     prim = [r["id"] for i, r in enumerate(runs) if pos.get(r.get("paired_with") or "", len(runs)) > i]
     live = [r["id"] for r in runs if r.get("state") in ("running", "paused") and r["id"] in prim]
     return (live or prim or [runs[-1]["id"]])[-1]
+
+
+def _fmt(v: Any) -> str:
+    return f"{v:.3g}" if isinstance(v, float) else str(v)
 
 
 def _applies_at(out: Any) -> Any:

@@ -4,7 +4,8 @@ No viser here: `server.panel` owns the GUI handles and the threads; this module 
 step records (and, in compare mode, the paired baseline run's records) into uPlot data tuples and
 phase-plane geometry, so the arithmetic can be tested without a browser.
 
-Charts (uPlot aligned mode, x = step t):
+Charts (uPlot aligned mode, x = step t; the baseline series come first so the watched run is drawn
+on top of them):
 
     x1        r, x1, x_hat1, baseline x1                      and the shift marker
     x2        x2, x_hat2, baseline x2
@@ -67,41 +68,41 @@ def _b(key: str, i: int | None = None) -> Callable[[dict], float]:
 
 CHARTS: tuple[Chart, ...] = (
     Chart("x1", "x1 vs reference", (
+        Line("x1 baseline", _i("x", 0), ORANGE, 1.5, baseline=True),
         Line("r", lambda r: r["r"], GREY, 1.5, (6, 4)),
         Line("x1", _i("x", 0), BLUE, 2.0),
         Line("x_hat1", _i("x_hat", 0), GREEN, 1.5, (3, 3)),
-        Line("x1 baseline", _i("x", 0), ORANGE, 1.5, baseline=True),
     ), y_label="x1"),
     Chart("x2", "x2 (regulated to 0)", (
+        Line("x2 baseline", _i("x", 1), ORANGE, 1.5, baseline=True),
         Line("x2", _i("x", 1), BLUE, 2.0),
         Line("x_hat2", _i("x_hat", 1), GREEN, 1.5, (3, 3)),
-        Line("x2 baseline", _i("x", 1), ORANGE, 1.5, baseline=True),
     ), y_label="x2"),
     Chart("u", "input u and its bounds", (
+        Line("u baseline", lambda r: r["u"], ORANGE, 1.5, baseline=True),
         Line("u", lambda r: r["u"], BLUE, 2.0),
         Line("+u_max", _b("u_max"), RED, 1.0, (6, 4)),
         Line("-u_max", lambda r: -r["bounds"]["u_max"], RED, 1.0, (6, 4)),
-        Line("u baseline", lambda r: r["u"], ORANGE, 1.5, baseline=True),
     ), y_label="u"),
     Chart("surprise", "surprise: raw, normalised; alpha (right)", (
+        Line("S norm baseline", lambda r: r["surprise_norm"], ORANGE, 1.5, baseline=True),
         Line("S raw", lambda r: r["surprise"], PURPLE, 1.0),
         Line("S norm", lambda r: r["surprise_norm"], RED, 2.0),
         Line("alpha", lambda r: r["alpha"], GREEN, 1.5, scale="alpha"),
-        Line("S norm baseline", lambda r: r["surprise_norm"], ORANGE, 1.5, baseline=True),
     ), right_scale="alpha", right_label="alpha", y_label="S"),
     Chart("cfi", "CFI = ||dtheta|| / epsilon (limit 1.0)", (
+        Line("CFI baseline", lambda r: r["cfi"], ORANGE, 1.5, baseline=True),
         Line("CFI", lambda r: r["cfi"], BLUE, 2.0),
         Line("1.0", lambda r: 1.0, RED, 1.0, (6, 4)),
-        Line("CFI baseline", lambda r: r["cfi"], ORANGE, 1.5, baseline=True),
     ), y_label="CFI", extra_scales={"y": {"range": (0.0, 1.2)}}),
     Chart("tighten", "tightening beta (left) vs bounds (right)", (
+        Line("beta1 baseline", _i("beta", 0), ORANGE, 1.5, baseline=True),
         Line("beta1", _i("beta", 0), BLUE, 2.0),
         Line("beta2", _i("beta", 1), TEAL, 2.0),
         Line("x_max1", _b("x_max", 0), RED, 1.0, (6, 4), scale="bound"),
         Line("x_tight1", _b("x_tight", 0), BLUE, 1.0, (2, 2), scale="bound"),
         Line("x_max2", _b("x_max", 1), PURPLE, 1.0, (6, 4), scale="bound"),
         Line("x_tight2", _b("x_tight", 1), TEAL, 1.0, (2, 2), scale="bound"),
-        Line("beta1 baseline", _i("beta", 0), ORANGE, 1.5, baseline=True),
     ), right_scale="bound", right_label="bound", y_label="beta"),
 )
 

@@ -4,19 +4,20 @@ One `RecordingStream` per run (application id ``cfdash``, recording id = the run
 ``<path>`` and, optionally, serves it live over gRPC on 127.0.0.1. Time is the sequence timeline
 ``step`` (the record's ``t``). Step records are buffered and sent as columns (`send_columns`) every
 `flush_every` steps or `flush_sec` seconds, whichever comes first: logging one row at a time costs
-tens of microseconds per entity and step, a column send costs about the same per *batch*.
+tens of microseconds per entity and step; a column send costs ~0.3 ms per entity and *batch*,
+so the series are grouped into few entities (several series each) and batches are large.
 
 Entity layout (SPEC section 7) and the default blueprint built from it:
 
-    /timeseries/state/x        Scalars (x1, x2), true state       -- view "state vs reference"
-    /timeseries/state/x_hat    Scalars (x1_hat, x2_hat)
-    /timeseries/state/r        Scalars (r)
-    /timeseries/input/u        Scalars (u)                        -- view "input vs bounds"
-    /timeseries/input/bounds   Scalars (+u_max, -u_max)
-    /timeseries/surprise/*     raw, norm, smoothed, alpha, eta    -- view "surprise and alpha"
-    /timeseries/cfi/*          cfi, drift                         -- view "CFI"
-    /timeseries/tightening/*   beta (2), x_tight (2)              -- view "tightening"
-    /timeseries/qp/*           iters, status_ok, fallback, violation, timing_us (5)
+    /timeseries/state/x                    Scalars x1, x2 (true state)    view "state vs reference"
+    /timeseries/state/reference_estimate   Scalars r, x1 estimate, x2 estimate
+    /timeseries/input/u                    Scalars u, +u_max, -u_max      view "input vs bounds"
+    /timeseries/surprise/values            raw, normalised, smoothed surprise, alpha, eta
+                                                                          view "surprise and alpha"
+    /timeseries/cfi/values                 CFI, drift                     view "CFI"
+    /timeseries/tightening/values          beta x1, beta x2, tightened x1 max, x2 max   view "tightening"
+    /timeseries/qp/values                  QP iterations, solved (0/1), fallback, violation
+    /timeseries/qp/timing_us               filter, adapt, QP build, QP solve, total (us)
     /phase/box                 LineStrips2D, static: the constraint box |x_i| <= x_max_i
     /phase/tight_box           LineStrips2D per step: the tightened box x_max - beta[0]
     /phase/state               Points2D per step: the true state (x1, x2)
@@ -47,27 +48,27 @@ TIMELINE = "step"
 # name -> (entity, number of columns, extractor(record) -> list of floats)
 _SERIES: dict[str, tuple[str, list[str]]] = {
     "x": ("/timeseries/state/x", ["x1", "x2"]),
-    "x_hat": ("/timeseries/state/x_hat", ["x1 estimate", "x2 estimate"]),
-    "r": ("/timeseries/state/r", ["r (x1 reference)"]),
-    "u": ("/timeseries/input/u", ["u"]),
-    "u_bounds": ("/timeseries/input/bounds", ["+u_max", "-u_max"]),
-    "surprise": ("/timeseries/surprise/raw", ["surprise (raw)"]),
-    "surprise_norm": ("/timeseries/surprise/norm", ["surprise (normalised)"]),
-    "surprise_smoothed": ("/timeseries/surprise/smoothed", ["surprise (smoothed)"]),
-    "alpha": ("/timeseries/surprise/alpha", ["alpha"]),
-    "eta": ("/timeseries/surprise/eta", ["eta"]),
-    "cfi": ("/timeseries/cfi/cfi", ["CFI"]),
-    "drift": ("/timeseries/cfi/drift", ["drift"]),
-    "beta": ("/timeseries/tightening/beta", ["beta x1", "beta x2"]),
-    "x_tight": ("/timeseries/tightening/x_tight", ["tightened x1 max", "tightened x2 max"]),
-    "qp_iters": ("/timeseries/qp/iters", ["QP iterations"]),
-    "qp_ok": ("/timeseries/qp/ok", ["QP solved"]),
-    "fallback": ("/timeseries/qp/fallback", ["fallback"]),
-    "violation": ("/timeseries/qp/violation", ["violation"]),
+    "ref_est": ("/timeseries/state/reference_estimate", ["r (x1 reference)", "x1 estimate", "x2 estimate"]),
+    "u": ("/timeseries/input/u", ["u", "+u_max", "-u_max"]),
+    "surprise": ("/timeseries/surprise/values",
+                 ["surprise (raw)", "surprise (normalised)", "surprise (smoothed)", "alpha", "eta"]),
+    "cfi": ("/timeseries/cfi/values", ["CFI", "drift"]),
+    "tightening": ("/timeseries/tightening/values",
+                   ["beta x1", "beta x2", "tightened x1 max", "tightened x2 max"]),
+    "qp": ("/timeseries/qp/values", ["QP iterations", "QP solved", "fallback", "violation"]),
     "timing": ("/timeseries/qp/timing_us", ["filter us", "adapt us", "qp build us", "qp solve us", "total us"]),
 }
 _TIMING_KEYS = ("filter_us", "adapt_us", "qp_build_us", "qp_solve_us", "total_us")
 _COLORS = [(31, 119, 180), (255, 127, 14), (44, 160, 44), (214, 39, 40), (148, 103, 189)]
+
+
+_WIDTH = {k: len(names) for k, (_e, names) in _SERIES.items()}
+_SLICES: dict[str, slice] = {}
+_o = 0
+for _k, _w in _WIDTH.items():
+    _SLICES[_k] = slice(_o, _o + _w)
+    _o += _w
+N_COLS = _o
 
 
 def _f(v: Any) -> float:
@@ -77,22 +78,23 @@ def _f(v: Any) -> float:
         return math.nan
 
 
-def _row(rec: dict) -> dict[str, list[float]]:
+def _pair(v: Any) -> list[float]:
+    if v is None:
+        return [math.nan, math.nan]
+    return [_f(v[0]), _f(v[1])]
+
+
+def _row(rec: dict) -> list[float]:
+    """One step record as the flat float row of the series, in `_SERIES` order."""
     b = rec.get("bounds") or {}
     um = _f(b.get("u_max"))
     tm = rec.get("timing") or {}
-    return {
-        "x": [_f(v) for v in rec["x"]], "x_hat": [_f(v) for v in rec.get("x_hat", (math.nan, math.nan))],
-        "r": [_f(rec.get("r"))], "u": [_f(rec.get("u"))], "u_bounds": [um, -um],
-        "surprise": [_f(rec.get("surprise"))], "surprise_norm": [_f(rec.get("surprise_norm"))],
-        "surprise_smoothed": [_f(rec.get("surprise_smoothed"))], "alpha": [_f(rec.get("alpha"))],
-        "eta": [_f(rec.get("eta"))], "cfi": [_f(rec.get("cfi"))], "drift": [_f(rec.get("drift"))],
-        "beta": [_f(v) for v in rec.get("beta", (math.nan, math.nan))],
-        "x_tight": [_f(v) for v in b.get("x_tight", (math.nan, math.nan))],
-        "qp_iters": [_f(rec.get("qp_iters"))], "qp_ok": [1.0 if rec.get("qp_status") == "solved" else 0.0],
-        "fallback": [1.0 if rec.get("fallback") else 0.0], "violation": [1.0 if rec.get("violation") else 0.0],
-        "timing": [_f(tm.get(k)) for k in _TIMING_KEYS],
-    }
+    g = rec.get
+    return [*_pair(rec["x"]), _f(g("r")), *_pair(g("x_hat")), _f(g("u")), um, -um,
+            _f(g("surprise")), _f(g("surprise_norm")), _f(g("surprise_smoothed")), _f(g("alpha")), _f(g("eta")),
+            _f(g("cfi")), _f(g("drift")), *_pair(g("beta")), *_pair(b.get("x_tight")),
+            _f(g("qp_iters")), 1.0 if g("qp_status") == "solved" else 0.0, 1.0 if g("fallback") else 0.0,
+            1.0 if g("violation") else 0.0, *(_f(tm.get(k)) for k in _TIMING_KEYS)]
 
 
 def _box(xm: np.ndarray) -> np.ndarray:
@@ -136,7 +138,7 @@ class RerunSink:
     `__call__`/`on_shift`, a shutdown path may call `close()` from another thread.
     """
 
-    flush_every = 64
+    flush_every = 128
     flush_sec = 0.25
 
     def __init__(self, path: str, run_id: str, scenario: Scenario, controller: str,
@@ -146,11 +148,12 @@ class RerunSink:
         self.live_url: str | None = None
         self._lock = threading.Lock()
         self._closed = False
-        self._rows: list[dict[str, list[float]]] = []
-        self._steps: list[int] = []
-        self._tight: list[np.ndarray] = []
-        self._state: list[list[float]] = []
-        self._plans: list[np.ndarray] = []
+        # preallocated column buffers: one row per buffered step
+        self._n = 0
+        self._steps = np.empty(self.flush_every, dtype=np.int64)
+        self._vals = np.empty((self.flush_every, N_COLS))
+        self._tight = np.empty((self.flush_every, 5, 2), dtype=np.float32)
+        self._plans: np.ndarray | None = None     # (flush_every, N + 1, 2), sized by the first plan
         self._last_send = time.monotonic()
         self._n_steps = 0
         rec = rr.RecordingStream(APP_ID, recording_id=run_id, make_default=False, make_thread_default=False)
@@ -165,10 +168,11 @@ class RerunSink:
     # ------------------------------------------------------------------ static
     def _log_static(self, sc: Scenario, controller: str) -> None:
         rec = self._rec
-        for key, (entity, names) in _SERIES.items():
+        for entity, names in _SERIES.values():
             cols = [_COLORS[i % len(_COLORS)] for i in range(len(names))]
-            if key == "u_bounds" or key == "x_tight":
-                cols = [(128, 128, 128)] * len(names)
+            for i, n in enumerate(names):
+                if "max" in n:   # bounds in grey
+                    cols[i] = (128, 128, 128)
             rec.log(entity, rr.SeriesLines(colors=cols, names=names, widths=[1.5] * len(names)), static=True)
         rec.log("/phase/box", rr.LineStrips2D([_box(sc.x_max)], colors=[(200, 60, 60)], radii=[0.01]),
                 static=True)
@@ -181,23 +185,37 @@ class RerunSink:
         with self._lock:
             if self._closed:
                 return
-            t = int(record["t"])
-            self._steps.append(t)
-            self._rows.append(_row(record))
+            if self._n == len(self._steps):
+                self._grow()
+            i = self._n
+            self._steps[i] = int(record["t"])
+            row = _row(record)
+            self._vals[i] = row
             b = record.get("bounds") or {}
-            self._tight.append(_box(np.asarray(b.get("x_tight", b.get("x_max", (1.0, 1.0))), dtype=float)))
-            x = record["x"]
-            self._state.append([_f(x[0]), _f(x[1])])
+            xt = b.get("x_tight", b.get("x_max"))
+            self._tight[i] = _box(np.asarray(xt if xt is not None else (math.nan, math.nan), dtype=float))
             plan = record.get("plan")
-            if plan is not None and plan.get("x"):
-                xp = np.asarray(plan["x"], dtype=np.float32).reshape(-1, 2)
-                xh = record.get("x_hat", x)
-                self._plans.append(np.vstack([np.asarray(xh, dtype=np.float32).reshape(1, 2), xp]))
+            xp = plan.get("x") if plan else None
+            if self._plans is None:
+                self._plans = np.empty((len(self._steps), (len(xp) if xp else 0) + 1, 2), dtype=np.float32)
+            P = self._plans[i]
+            P[0] = row[3:5] if not math.isnan(row[3]) else row[0:2]     # the plan starts at the estimate
+            if xp is not None and len(xp) + 1 == P.shape[0]:
+                P[1:] = xp
             else:
-                self._plans.append(np.asarray([x], dtype=np.float32).reshape(1, 2))
+                P[1:] = P[0]
+            self._n += 1
             self._n_steps += 1
-            if len(self._steps) >= self.flush_every or time.monotonic() - self._last_send >= self.flush_sec:
+            if self._n >= self.flush_every or time.monotonic() - self._last_send >= self.flush_sec:
                 self._send_locked()
+
+    def _grow(self) -> None:   # flush_every was raised after construction
+        n = max(self.flush_every, 2 * len(self._steps))
+        self._steps = np.resize(self._steps, n)
+        self._vals = np.resize(self._vals, (n, N_COLS))
+        self._tight = np.resize(self._tight, (n, 5, 2))
+        if self._plans is not None:
+            self._plans = np.resize(self._plans, (n, *self._plans.shape[1:]))
 
     def on_shift(self, event: dict) -> None:
         """Log a shift as a text-log entry at the step it applies (`event["at"]`)."""
@@ -221,24 +239,26 @@ class RerunSink:
             self._rec.reset_time()
 
     def _send_locked(self) -> None:
-        if not self._steps:
+        n = self._n
+        if n == 0:
             return
         rec = self._rec
-        steps = np.asarray(self._steps, dtype=np.int64)
-        idx = [rr.TimeColumn(TIMELINE, sequence=steps)]
+        # copies: the buffers are reused and Rerun may hold on to the arrays it is given
+        idx = [rr.TimeColumn(TIMELINE, sequence=self._steps[:n].copy())]
+        vals = self._vals[:n].copy()
         for key, (entity, _names) in _SERIES.items():
-            vals = np.asarray([r[key] for r in self._rows], dtype=np.float64)
-            rec.send_columns(entity, indexes=idx, columns=rr.Scalars.columns(scalars=vals))
-        n = len(steps)
-        ones = [1] * n
+            rec.send_columns(entity, indexes=idx, columns=rr.Scalars.columns(scalars=np.ascontiguousarray(vals[:, _SLICES[key]])))
+        ones = np.ones(n, dtype=np.int32)
+        # uniform-length strips go in as one (n, k, 2) array: 25x faster than a list of strips
         rec.send_columns("/phase/tight_box", indexes=idx,
-                         columns=rr.LineStrips2D.columns(strips=self._tight).partition(lengths=ones))
+                         columns=rr.LineStrips2D.columns(strips=self._tight[:n].copy()).partition(lengths=ones))
         rec.send_columns("/phase/state", indexes=idx,
-                         columns=rr.Points2D.columns(positions=np.asarray(self._state, dtype=np.float32))
+                         columns=rr.Points2D.columns(positions=vals[:, 0:2].astype(np.float32))
                          .partition(lengths=ones))
-        rec.send_columns("/phase/plan", indexes=idx,
-                         columns=rr.LineStrips2D.columns(strips=self._plans).partition(lengths=ones))
-        self._rows.clear(); self._steps.clear(); self._tight.clear(); self._state.clear(); self._plans.clear()
+        if self._plans is not None:
+            rec.send_columns("/phase/plan", indexes=idx,
+                             columns=rr.LineStrips2D.columns(strips=self._plans[:n].copy()).partition(lengths=ones))
+        self._n = 0
         self._last_send = time.monotonic()
 
     def flush(self) -> None:

@@ -32,12 +32,31 @@ def _finite(v: Any) -> Any:
     return v
 
 
+def _encode_json(record: Any) -> bytes:
+    try:
+        return json.dumps(record, separators=(",", ":"), allow_nan=False).encode()
+    except ValueError:
+        return json.dumps(_finite(record), separators=(",", ":"), allow_nan=False).encode()
+
+
+try:   # msgspec (a viser dependency) encodes a step record ~25x faster than json, NaN/inf -> null
+    import msgspec
+
+    _enc = msgspec.json.Encoder()
+
+    def encode_bytes(record: Any) -> bytes:
+        """Strict, compact JSON as bytes; NaN and inf (which JSON cannot carry) become null."""
+        try:
+            return _enc.encode(record)
+        except (TypeError, msgspec.EncodeError):   # e.g. a numpy scalar slipped in: the slow path
+            return _encode_json(record)
+except ImportError:  # pragma: no cover
+    encode_bytes = _encode_json
+
+
 def encode(record: Any) -> str:
     """Strict, compact JSON; NaN and inf (which JSON cannot carry) become null."""
-    try:
-        return json.dumps(record, separators=(",", ":"), allow_nan=False)
-    except ValueError:
-        return json.dumps(_finite(record), separators=(",", ":"), allow_nan=False)
+    return encode_bytes(record).decode()
 
 
 class TelemetryStore:
@@ -72,8 +91,9 @@ class TelemetryStore:
 
     def append(self, record: dict) -> str:
         """Encode, keep in the ring, write to the file; returns the encoded JSON (no newline)."""
-        line = encode(record)
-        data = line.encode() + b"\n"
+        data = encode_bytes(record)
+        line = data.decode()
+        data += b"\n"
         with self._lock:
             if self._closed:
                 return line

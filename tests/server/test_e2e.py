@@ -67,8 +67,8 @@ def test_run_shift_stream_stop_and_recording_match_the_telemetry(live_server, tm
     xs = scalars_by_step(str(rrd), "/timeseries/state/x")
     assert sorted(xs) == list(range(len(tel)))                            # same step count
     assert all(xs[r["t"]] == r["x"] for r in tel)                          # same values, exactly
-    surprise = scalars_by_step(str(rrd), "/timeseries/surprise/norm")
-    assert all(surprise[r["t"]] == [r["surprise_norm"]] for r in tel)
+    surprise = scalars_by_step(str(rrd), "/timeseries/surprise/values")
+    assert all(surprise[r["t"]][1] == r["surprise_norm"] for r in tel)
     assert applies_at in entity_steps(str(rrd))["/events/shifts"]
     v = _rerun_verify(rrd)
     assert v.returncode == 0, v.stderr[-400:]

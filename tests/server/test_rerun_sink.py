@@ -41,10 +41,15 @@ def test_recording_round_trips_every_step_and_the_shift(tmp_path):
         assert xs[r["t"]] == r["x"]            # exact float64 round trip
     us = scalars_by_step(path, "/timeseries/input/u")
     assert [us[r["t"]][0] for r in recs] == [r["u"] for r in recs]
-    cfi = scalars_by_step(path, "/timeseries/cfi/cfi")
+    cfi = scalars_by_step(path, "/timeseries/cfi/values")
     assert [cfi[r["t"]][0] for r in recs] == [r["cfi"] for r in recs]
+    tight = scalars_by_step(path, "/timeseries/tightening/values")
+    assert all(tight[r["t"]] == r["beta"] + r["bounds"]["x_tight"] for r in recs)
+    sur = scalars_by_step(path, "/timeseries/surprise/values")
+    assert all(sur[r["t"]] == [r["surprise"], r["surprise_norm"], r["surprise_smoothed"], r["alpha"], r["eta"]]
+               for r in recs)
     steps = entity_steps(path)
-    for ent in ("/phase/state", "/phase/plan", "/phase/tight_box", "/timeseries/tightening/beta"):
+    for ent in ("/phase/state", "/phase/plan", "/phase/tight_box", "/timeseries/tightening/values"):
         assert steps[ent] == set(range(150)), ent
     assert steps["/events/shifts"] == {80}
     assert any("shift at step 80" in t for t in text_logs(path, "/events/shifts"))

@@ -1,0 +1,86 @@
+"""Cost of serving a run (telemetry JSONL + Rerun recording + one subscriber) over the bare loop step.
+
+    python benchmarks/service_overhead.py [--steps 3000] [--repeats 3] [--controller cf]
+
+Bare: `ClosedLoop.step()` with no sink, timed step by step (plant included, like a served step).
+Served: the same scenario, seed and steps through `RunManager` at full speed (`rate_hz: null`);
+per-step time = the interval between consecutive `step` events seen by a subscriber. Each repeat
+runs both, alternating, so drifts of this noisy machine hit both. Target: <= 15 % overhead.
+"""
+
+from __future__ import annotations
+
+import argparse
+import tempfile
+import threading
+import time
+
+import numpy as np
+from service_common import machine, stats
+
+from cfdash.core.loop import ClosedLoop
+from cfdash.core.scenario import get_scenario
+from server.manager import RunManager
+
+
+def bare(scenario: str, controller: str, steps: int, seed: int, plan: bool) -> np.ndarray:
+    sc = get_scenario(scenario).with_steps(steps)
+    loop = ClosedLoop(sc, controller, "linear", seed, plan_in_record=plan)
+    dt = np.empty(steps)
+    for i in range(steps):
+        t0 = time.perf_counter()
+        loop.step()
+        dt[i] = time.perf_counter() - t0
+    return dt * 1e6
+
+
+def served(scenario: str, controller: str, steps: int, seed: int, record: bool) -> tuple[np.ndarray, float]:
+    with tempfile.TemporaryDirectory() as d:
+        m = RunManager(d, record=record)
+        stamps: list[float] = []
+        done = threading.Event()
+
+        def on(ev: str, data: dict) -> None:
+            if ev == "step":
+                stamps.append(time.perf_counter())
+            elif ev == "state" and data["state"] in ("finished", "failed", "stopped"):
+                done.set()
+
+        t0 = time.perf_counter()
+        rid = m.create({"scenario": scenario, "controller": controller, "seed": seed, "steps": steps,
+                        "rate_hz": None})[0]
+        m.subscribe(rid, on)
+        done.wait(600)
+        wall = time.perf_counter() - t0
+        assert m.get(rid)["state"] == "finished", m.get(rid)
+        m.shutdown()
+    return np.diff(np.asarray(stamps)) * 1e6, wall
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--scenario", default="abrupt")
+    ap.add_argument("--controller", default="cf")
+    ap.add_argument("--steps", type=int, default=3000)
+    ap.add_argument("--repeats", type=int, default=3)
+    a = ap.parse_args()
+    print(machine())
+    print(f"scenario {a.scenario}, controller {a.controller}, {a.steps} steps x {a.repeats} repeats")
+    b, bp, s, sn = [], [], [], []
+    for r in range(a.repeats):
+        b.append(bare(a.scenario, a.controller, a.steps, r, plan=False))
+        bp.append(bare(a.scenario, a.controller, a.steps, r, plan=True))
+        s.append(served(a.scenario, a.controller, a.steps, r, record=True)[0])
+        sn.append(served(a.scenario, a.controller, a.steps, r, record=False)[0])
+    b, bp, s, sn = (np.concatenate(x) for x in (b, bp, s, sn))
+    print(f"bare loop step (no plan in record)      : {stats(b)}")
+    print(f"bare loop step (plan in record)         : {stats(bp)}")
+    print(f"served, telemetry only                  : {stats(sn)}")
+    print(f"served, telemetry + Rerun recording     : {stats(s)}")
+    for name, base in (("no-plan bare", b), ("plan bare", bp)):
+        print(f"overhead vs {name:<12}: median {np.median(s) / np.median(base) - 1:+.1%}, "
+              f"mean {np.mean(s) / np.mean(base) - 1:+.1%}  (target <= +15%)")
+
+
+if __name__ == "__main__":
+    main()
