@@ -371,7 +371,7 @@ def _f(v: Any) -> str:
     if isinstance(v, (int, np.integer)) and not isinstance(v, bool):
         return str(int(v))
     v = float(v)
-    if v == 0:
+    if abs(v) < 1e-12:  # display only: floating-point rounding between identical trajectories
         return "0"
     if abs(v) >= 100:
         return f"{v:.0f}"
@@ -382,7 +382,7 @@ def _f(v: Any) -> str:
 
 def _ci_cell(d: dict) -> str:
     if d["mean"] is None:
-        return "-"
+        return f"- ({d['n_null']} null)" if d.get("n_null") else "-"
     s = f"{_f(d['mean'])} [{_f(d['lo'])}, {_f(d['hi'])}]"
     if d.get("n_null"):
         s += f" ({d['n_null']} null)"
