@@ -63,6 +63,7 @@ def test_control_page_start_watch_shift_pause(service: Service, page) -> None:
     page.click("#start-btn")
     _wait(page, service, "document.getElementById('start-msg').textContent.startsWith('started ')")
     run_id = page.locator("#start-msg").inner_text().split()[-1]
+    page.wait_for_selector(f"#runs tr[data-id='{run_id}']", timeout=5000)
     assert page.locator(f"#runs tr[data-id='{run_id}']").count() == 1
 
     # t advances in the live header, fed by the SSE stream.

@@ -28,11 +28,12 @@ def _charts(page) -> list[dict]:
     and whether the shift-marker series (the last one) has a spike."""
     return page.evaluate(f"""() => {UPLOTS}.map(({{chart}}) => {{
         const d = chart.data, t = d[0], m = d[d.length - 1];
+        const k = chart.series.findIndex((s, i) => i > 0 && !String(s.label).includes('baseline'));
         return {{title: chart.root.querySelector('.u-title')?.textContent || '',
                  labels: chart.series.map(s => s.label), shown: chart.series.map(s => s.show),
                  n: t.length, t_last: t.length ? t[t.length - 1] : -1,
                  marker: Array.from(m).some(v => v === 1),
-                 finite: Array.from(d[1]).every(Number.isFinite)
+                 finite: Array.from(d[k]).every(Number.isFinite)
                          && d.slice(1, -1).some(a => Array.from(a).some(v => Number.isFinite(v) && v !== 0))}};
     }})""")
 

@@ -34,8 +34,11 @@ def test_chart_data_matches_records_and_marks_shift(records: list[dict]) -> None
     b = x1[1 + labels.index("x1 baseline")]
     assert np.all(np.isnan(b[:10])), "baseline steps that do not exist are gaps"
     np.testing.assert_allclose(b[10:], [r["x"][0] + 1.0 for r in records[10:]])
-    cfi = pv.chart_data(pv.CHARTS[4], records, None, [])
-    assert np.all(cfi[2] == 1.0) and np.all(cfi[1] <= 1.0 + 1e-9)
+    ch = pv.CHARTS[4]
+    cfi = pv.chart_data(ch, records, None, [])
+    col = {ln.label: cfi[1 + i] for i, ln in enumerate(ch.lines)}
+    assert np.all(col["1.0"] == 1.0) and np.all(col["CFI"] <= 1.0 + 1e-9)
+    assert np.all(col["CFI baseline"] == 0.0), "without a baseline its hidden series is zeros, not NaN"
 
 
 def test_baseline_series_hidden_without_compare() -> None:
