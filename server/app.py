@@ -15,6 +15,7 @@ from __future__ import annotations
 import logging
 import os
 import shutil
+import signal
 import subprocess
 import sys
 from contextlib import asynccontextmanager
@@ -145,6 +146,13 @@ def _start_rerun_web(settings: Settings) -> tuple[subprocess.Popen | None, str |
     return p, url
 
 
+def _killpg(p: subprocess.Popen, sig: int) -> None:
+    try:
+        os.killpg(p.pid, sig)
+    except (ProcessLookupError, PermissionError):
+        pass
+
+
 def create_app(settings: Settings | None = None) -> FastAPI:
     """The service. `settings` default: `Settings.from_env(demo=False)` (tests and embedding)."""
     settings = settings or Settings.from_env(demo=False)
@@ -189,12 +197,12 @@ def create_app(settings: Settings | None = None) -> FastAPI:
                 except Exception:
                     log.exception("panel stop failed")
             manager.shutdown()
-            if web is not None:
-                web.terminate()
+            if web is not None:   # its own process group: the `rerun` wrapper and the viewer under it
+                _killpg(web, signal.SIGTERM)
                 try:
                     web.wait(5)
                 except subprocess.TimeoutExpired:
-                    web.kill()
+                    _killpg(web, signal.SIGKILL)
             app.state.manager = None
 
     app = FastAPI(title="cfdash", version="0.1.0", lifespan=lifespan,

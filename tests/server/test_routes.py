@@ -346,3 +346,21 @@ def test_many_concurrent_requests_do_not_disturb_a_run(client):
     for t in th:
         t.join()
     assert errors == [] and _state(client, rid) == "running"
+
+
+def test_live_grpc_stream_binds_loopback_and_frees_its_port(tmp_path):
+    import socket
+
+    from conftest import free_port
+    port = free_port()
+    m = RunManager(str(tmp_path), max_runs=1, rerun_grpc_port=port)
+    try:
+        rid = m.create({"scenario": "abrupt", "steps": None, "rate_hz": 100})[0]
+        assert m.get(rid)["rerun_live_url"] == f"rerun+http://127.0.0.1:{port}/proxy"
+        with socket.create_connection(("127.0.0.1", port), timeout=2):
+            pass
+        m.command(rid, "stop")
+        rid2 = m.create({"scenario": "abrupt", "steps": 20})[0]     # the port went back to the pool
+        assert m.get(rid2)["rerun_live_url"] == f"rerun+http://127.0.0.1:{port}/proxy"
+    finally:
+        m.shutdown()
