@@ -3,13 +3,18 @@
 from __future__ import annotations
 
 import base64
+import os
 import socket
 import subprocess
 import sys
+import time
+from collections.abc import Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 
 import httpx
+import pytest
 
 CHROMIUM = "/usr/bin/chromium"
 FLAGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
@@ -71,3 +76,50 @@ def png_stats(page: object, png: bytes) -> dict:
             const m = s / n;
             return {std: Math.sqrt(Math.max(0, s2 / n - m * m)), colors: seen.size};
         }""", url)
+
+
+@contextmanager
+def launch_service(data: Path, token: str | None = None) -> Iterator[Service]:
+    """`cfdash serve --no-demo` on free ports with `data` as its data dir (and CFDASH_TOKEN=token)."""
+    if not os.path.exists(CHROMIUM):
+        pytest.skip(f"{CHROMIUM} is absent (apt-get install -y chromium); browser tests need it")
+    try:
+        import server.app  # noqa: F401
+    except ImportError as e:
+        pytest.skip(f"the service (server.app) is not importable: {e}")
+    port, panel_port = free_port(), free_port()
+    log_path = data / "serve.log"
+    cmd = cfdash_cmd() + ["serve", "--no-demo", "--host", "127.0.0.1", "--port", str(port),
+                           "--panel-port", str(panel_port), "--data-dir", str(data)]
+    env = {**os.environ, "PYTHONUNBUFFERED": "1"}
+    env.pop("CFDASH_TOKEN", None)
+    if token:
+        env["CFDASH_TOKEN"] = token
+    with open(log_path, "wb") as logf:
+        proc = subprocess.Popen(cmd, stdout=logf, stderr=subprocess.STDOUT, env=env, cwd=str(ROOT))
+    base = f"http://127.0.0.1:{port}"
+    try:
+        health: dict = {}
+        deadline = time.monotonic() + 90
+        while time.monotonic() < deadline:
+            if proc.poll() is not None:
+                pytest.fail(f"cfdash serve exited with {proc.returncode}:\n{log_path.read_text(errors='replace')[-3000:]}")
+            try:
+                r = httpx.get(base + "/health", timeout=2.0)
+                if r.status_code == 200:
+                    health = r.json()
+                    break
+            except httpx.HTTPError:
+                pass
+            time.sleep(0.3)
+        else:
+            pytest.fail(f"cfdash serve did not answer /health in 90 s:\n{log_path.read_text(errors='replace')[-3000:]}")
+        pp = int(health.get("panel_port") or panel_port)
+        yield Service(base, f"http://127.0.0.1:{pp}/", proc, log_path)
+    finally:
+        proc.terminate()
+        try:
+            proc.wait(timeout=20)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait(timeout=5)

@@ -9,58 +9,16 @@ from __future__ import annotations
 
 import os
 import shutil
-import subprocess
-import time
 from collections.abc import Iterator
 
-import httpx
 import pytest
-from browser_helpers import ARTIFACTS, CHROMIUM, FLAGS, ROOT, Service, cfdash_cmd, free_port  # noqa: F401
+from browser_helpers import CHROMIUM, FLAGS, Service, launch_service
 
 
 @pytest.fixture(scope="session")
 def service(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Service]:
-    try:
-        import server.app  # noqa: F401
-    except ImportError as e:
-        pytest.skip(f"the service (server.app) is not importable: {e}")
-    data = tmp_path_factory.mktemp("cfdash-data")
-    port, panel_port = free_port(), free_port()
-    log_path = data / "serve.log"
-    cmd = cfdash_cmd() + ["serve", "--no-demo", "--host", "127.0.0.1", "--port", str(port),
-                           "--panel-port", str(panel_port), "--data-dir", str(data)]
-    env = {**os.environ, "PYTHONUNBUFFERED": "1"}
-    env.pop("CFDASH_TOKEN", None)
-    with open(log_path, "wb") as logf:
-        proc = subprocess.Popen(cmd, stdout=logf, stderr=subprocess.STDOUT, env=env, cwd=str(ROOT))
-    base = f"http://127.0.0.1:{port}"
-    health: dict = {}
-    deadline = time.monotonic() + 90
-    while time.monotonic() < deadline:
-        if proc.poll() is not None:
-            pytest.fail(f"cfdash serve exited with {proc.returncode}:\n{log_path.read_text(errors='replace')[-3000:]}")
-        try:
-            r = httpx.get(base + "/health", timeout=2.0)
-            if r.status_code == 200:
-                health = r.json()
-                break
-        except httpx.HTTPError:
-            pass
-        time.sleep(0.3)
-    else:
-        proc.kill()
-        pytest.fail(f"cfdash serve did not answer /health in 90 s:\n{log_path.read_text(errors='replace')[-3000:]}")
-    pp = int(health.get("panel_port") or panel_port)
-    svc = Service(base, f"http://127.0.0.1:{pp}/", proc, log_path)
-    try:
+    with launch_service(tmp_path_factory.mktemp("cfdash-data")) as svc:
         yield svc
-    finally:
-        proc.terminate()
-        try:
-            proc.wait(timeout=20)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait(timeout=5)
 
 
 @pytest.fixture(scope="session")
