@@ -32,7 +32,7 @@ def run_jobs_ray(fn: Callable[[Any], Any], jobs: Sequence[Any], workers: int = 1
     started = False
     if not ray.is_initialized():
         if address:
-            ray.init(address=address, include_dashboard=False, log_to_driver=False)
+            ray.init(address=address, log_to_driver=False)
         else:
             ray.init(num_cpus=max(1, workers), include_dashboard=False, log_to_driver=False)
             started = True

@@ -98,6 +98,12 @@ def test_ray_backend_gives_identical_metrics(local, tmp_path, case_file):
         jobs = [(s, c, "linear", seed, STEPS) for s in sc for c in ("cf", "nominal") for seed in (0, 1)]
         rows = run_jobs(run_one, jobs, workers=2, progress=False, backend="ray")
         assert ray.is_initialized()  # a Ray the caller started is left running
+        # the command line joins that instance by address (what --ray-address does on a cluster)
+        joined = tmp_path / "joined.parquet"
+        addr = ray.get_runtime_context().gcs_address
+        p = _cli("--scenarios", "abrupt", "--controllers", "cf", "--seeds", "1", "--steps", str(STEPS),
+                 "--backend", "ray", "--ray-address", addr, "--out", str(joined), "--quiet")
+        assert p.returncode == 0, p.stderr[-3000:]
     finally:
         ray.shutdown()
     local_rows = sorted(local.to_pylist(), key=lambda r: (r["scenario"] != "abrupt", r["controller"] != "cf",
@@ -108,6 +114,8 @@ def test_ray_backend_gives_identical_metrics(local, tmp_path, case_file):
     p = _cli("--scenarios", "abrupt", "--controllers", "nominal", "--seeds", "0-1", "--steps", str(STEPS),
              "--backend", "ray", "--workers", "2", "--out", str(out), "--quiet")
     assert p.returncode == 0, p.stderr[-3000:]
+    _same_metrics(pq.read_table(joined).to_pylist(),
+                  [r for r in local_rows if r["scenario"] == "abrupt" and r["controller"] == "cf" and r["seed"] == 1])
     cli_rows = pq.read_table(out).to_pylist()
     _same_metrics(cli_rows, [r for r in local_rows if r["scenario"] == "abrupt" and r["controller"] == "nominal"])
 
