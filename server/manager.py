@@ -236,13 +236,13 @@ class _Run:
     # --- readers ---
     def metrics(self, fresh_s: float = 1.0) -> dict | None:
         if self.loop is None:
-            return None
+            return self._metrics
         now = time.monotonic()
         if self._metrics is not None and (self._metrics_t == self.t or now - self._metrics_at < fresh_s):
             return self._metrics
         with self.lock:
             if self.loop is None or len(self.loop.metrics) == 0:
-                return None
+                return self._metrics
             m = json.loads(encode(self.loop.metrics.compute()))
             self._metrics, self._metrics_at, self._metrics_t = m, now, self.t
         return m
@@ -413,6 +413,8 @@ class _Worker(threading.Thread):
             except Exception:  # noqa: BLE001
                 log.exception("run %s: metrics failed", r.id)
             r.set_state(final, error, before_publish=lambda r=r: self.manager._close_files(r, final))
+            with r.lock:
+                r.loop = None   # a finished run keeps its summary and files, not its controller
         # anyone still waiting for an answer gets a refusal
         while True:
             try:

@@ -36,6 +36,7 @@ log = logging.getLogger("cfdash.panel")
 
 HISTORY = 2000                 # records kept per watched run (the window slider's maximum)
 UPDATE_HZ = 15.0
+MAX_DUTY = 0.10                # most of one core the chart/scene pushes may take
 RUNLIST_EVERY_S = 1.0
 NONE = "(none)"
 
@@ -159,6 +160,7 @@ class Panel:
         self._dirty = True
         self._last_version: tuple = ()
         self._last_runlist = 0.0
+        self._next_push = 0.0
         self._stop = threading.Event()
         self._build()
         self._thread = threading.Thread(target=self._loop, name="cfdash-panel", daemon=True)
@@ -399,16 +401,23 @@ class Panel:
         key = (ver, bver)
         if key == self._last_version and not self._dirty:
             return
+        if time.monotonic() < self._next_push:
+            return      # throttled: a later tick pushes (the version stays unseen until then)
         self._last_version = key
         self._dirty = False
         self.h_msg.content = getattr(self, "_msg", "")
         base_by_t = {int(r["t"]): r for r in base_recs} if self.base is not None else None
+        t0 = time.perf_counter()
         if recs:
             with self.server.atomic():
                 for ch in pv.CHARTS:
                     self.h_charts[ch.key].data = pv.chart_data(ch, recs, base_by_t, shifts)
                 self._draw_scene(recs, base_recs)
         self._draw_status(recs)
+        # Keep the panel under ~MAX_DUTY of one core so it never slows the runs down: a 2000-step
+        # window costs ~24 ms to rebuild, which then updates at ~4 Hz instead of UPDATE_HZ.
+        cost = time.perf_counter() - t0
+        self._next_push = time.monotonic() + cost * (1.0 / MAX_DUTY - 1.0)
 
     def _refresh_runs(self) -> None:
         try:

@@ -54,6 +54,10 @@ def test_recording_round_trips_every_step_and_the_shift(tmp_path):
     assert steps["/events/shifts"] == {80}
     assert any("shift at step 80" in t for t in text_logs(path, "/events/shifts"))
 
+    from rerun.chunk import RrdReader
+    rd = RrdReader(path)
+    assert [(r.application_id, r.recording_id) for r in rd.recordings()] == [("cfdash", "test-run")]
+    assert [b.application_id for b in rd.blueprints()] == ["cfdash"]          # the default blueprint
     v = subprocess.run([_rerun_bin(), "rrd", "verify", path], capture_output=True, text=True, timeout=60)
     assert v.returncode == 0, v.stderr[-500:]
 
