@@ -11,6 +11,7 @@ from __future__ import annotations
 import argparse
 import os
 import platform
+import time
 
 import numpy as np
 
@@ -18,15 +19,20 @@ from cfdash.core.loop import ClosedLoop
 from cfdash.core.scenario import get_scenario
 
 KEYS = ("total_us", "filter_us", "adapt_us", "qp_build_us", "qp_solve_us")
+# wall-clock figures inflate on a shared machine; the thread CPU time of the whole loop.step (plant
+# included, a few microseconds) is printed too as the load-robust figure
+CPU = "cpu_us"
 
 
 def measure(scenario: str, controller: str, model: str, steps: int, seeds: list[int]) -> dict[str, np.ndarray]:
     sc = get_scenario(scenario).with_steps(steps)
-    out: dict[str, list[float]] = {k: [] for k in KEYS}
+    out: dict[str, list[float]] = {k: [] for k in (*KEYS, CPU)}
     for seed in seeds:
         loop = ClosedLoop(sc, controller, model, seed, plan_in_record=False)
         for _ in range(steps):
+            c0 = time.thread_time()
             rec = loop.step()
+            out[CPU].append((time.thread_time() - c0) * 1e6)
             for k in KEYS:
                 out[k].append(rec["timing"][k])
     return {k: np.array(v) for k, v in out.items()}
@@ -42,13 +48,13 @@ def main() -> None:
     a = ap.parse_args()
     seeds = [int(s) for s in a.seeds.split(",")]
     print(f"machine: {platform.processor() or platform.machine()}, {os.cpu_count()} cpus, "
-          f"python {platform.python_version()}, numpy {np.__version__}")
+          f"python {platform.python_version()}, numpy {np.__version__}, load average {os.getloadavg()[0]:.1f}")
     print(f"scenario {a.scenario}, {a.steps} steps x seeds {seeds}; microseconds per controller step")
-    print(f"{'controller':<10} {'model':<7} " + " ".join(f"{k[:-3] + ' med/p99':>20}" for k in KEYS))
+    print(f"{'controller':<10} {'model':<7} " + " ".join(f"{k[:-3] + ' med/p99':>20}" for k in (*KEYS, CPU)))
     for c in a.controllers.split(","):
         for m in a.models.split(","):
             r = measure(a.scenario, c, m, a.steps, seeds)
-            cells = " ".join(f"{np.median(r[k]):>10.0f}/{np.percentile(r[k], 99):<9.0f}" for k in KEYS)
+            cells = " ".join(f"{np.median(r[k]):>10.0f}/{np.percentile(r[k], 99):<9.0f}" for k in (*KEYS, CPU))
             print(f"{c:<10} {m:<7} {cells}")
 
 

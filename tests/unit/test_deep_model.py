@@ -247,3 +247,38 @@ def test_one_step_calibration_on_held_out_nominal_data(shipped):
     assert 0.90 <= cal["coverage_95"] <= 0.99
     assert 0.90 <= cal["coverage_95_joint"] <= 0.99
     assert cal["rmse"] < 0.04 and cal["x_rmse"] < 0.03
+
+
+def test_sensitivity_mode_tracks_the_filter_derivative_better_than_a_fixed_belief():
+    """With sensitivity=True, jac is d o_mean / d theta through the filter recursion (the belief mean
+    depends on theta). Reference: finite differences of a whole EKF run at theta +- h."""
+    from cfdash.core.models.base import update
+
+    sc = get_scenario("nominal")
+    data = deep.simulate_exciting(sc, 40, seed=99, u_frac=0.9)
+    m0 = deep.model_from_checkpoint(deep.ASSET)
+    th = m0.get_params()
+
+    def run(model, theta, record=False):
+        model.set_params(theta)
+        b = Belief(np.array([0.0, 0.0]), 1e-4 * np.eye(2))
+        jac = None
+        for t in range(40):
+            if record:
+                jac = model.pred_loglik_grad(b, float(data.u[t]), data.y[t + 1], t).jac
+            pr = predict(model, b, float(data.u[t]), t)
+            if t < 39:
+                b = update(model, pr, data.y[t + 1])
+        return pr.o_mean, jac
+
+    h = 1e-6
+    fd = np.zeros((2, len(th)))
+    for k in range(len(th)):
+        e = np.zeros(len(th))
+        e[k] = h
+        fd[:, k] = (run(m0, th + e)[0] - run(m0, th - e)[0]) / (2 * h)
+    _, j_sens = run(deep.DeepModel(m0.params, m0.meta, sensitivity=True), th, record=True)
+    _, j_fixed = run(deep.DeepModel(m0.params, m0.meta, sensitivity=False), th, record=True)
+    err_s = np.linalg.norm(j_sens - fd) / np.linalg.norm(fd)
+    err_f = np.linalg.norm(j_fixed - fd) / np.linalg.norm(fd)
+    assert err_s < 0.1 and err_s < 0.5 * err_f

@@ -228,9 +228,11 @@ class DeepModel(LatentModel):
     family = "deep"
     adaptive = True
 
-    def __init__(self, params: dict[str, np.ndarray], meta: dict, adapt: str = "skip"):
+    def __init__(self, params: dict[str, np.ndarray], meta: dict, adapt: str = "skip",
+                 sensitivity: bool = False):
         if adapt not in ("skip", "head"):
             raise ValueError(f"adapt must be 'skip' or 'head', got {adapt!r}")
+        self.sensitivity = sensitivity
         self.params = {k: np.array(v, dtype=float, copy=True) for k, v in params.items()}
         self.meta = meta
         self.adapt = adapt
@@ -252,7 +254,7 @@ class DeepModel(LatentModel):
             nA = nz * (H + 1)
             self._blocks = {"A": slice(0, nA), "C": slice(nA, nA + ny * (H + 1))}
         self._p = max(s.stop for s in self._blocks.values())
-        self._a = np.empty(nz + 1)
+        self._sens = np.zeros((nz, self._p))   # d mu_t / d theta through the filter (sensitivity mode)
 
     def _za(self, z, u) -> np.ndarray:
         a = np.empty(self.nz + 1)
@@ -324,7 +326,9 @@ class DeepModel(LatentModel):
         return Belief(z, 0.01 * np.eye(self.nz))
 
     def clone(self) -> DeepModel:
-        return DeepModel(self.params, self.meta, self.adapt)
+        m = DeepModel(self.params, self.meta, self.adapt, self.sensitivity)
+        m._sens = self._sens.copy()
+        return m
 
     # ---------------------------------------------------------------- adaptation
     def get_params(self) -> np.ndarray:
@@ -426,7 +430,7 @@ class DeepModel(LatentModel):
         W = 0.5 * (np.outer(g, g) - Sinv)
         Jlv = ro.Jlv
         G = C.T @ W @ C
-        if self.adapt == "skip":
+        if self.adapt == "skip" and not self.sensitivity:
             # closed form of the general expression below for theta = (vec A, B, vec C)
             ny = self.ny
             w = C.T @ g + Jlv.T @ (np.diag(W) * r)
@@ -437,7 +441,14 @@ class DeepModel(LatentModel):
                                  np.kron(np.eye(ny), zp)], axis=1)
             return GradInfo(float(logp), grad, do, S, e)
         dzp, dA, dod, dC = self._dtheta(mu, u, zp, rf, ro)
+        if self.sensitivity:
+            # recursive prediction error: the belief mean itself depends on theta through the
+            # filter, mu_t = zp_{t-1} + K (y - o); d mu / d theta is carried from step to step
+            dzp = dzp + A @ self._sens
         do = dod + C @ dzp
+        if self.sensitivity:
+            K = Pp @ C.T @ Sinv
+            self._sens = dzp - K @ do
         dR = r[:, None] * (Jlv @ dzp)                           # (ny, p)
         grad = g @ do + np.diag(W) @ dR
         grad += 2.0 * np.einsum("ack,ca->k", dA, P @ A.T @ G)
@@ -505,14 +516,14 @@ def _load_for(key: tuple[float, ...], scenario_json: str) -> tuple[dict[str, np.
     return params, meta
 
 
-def pretrained_deep(scenario: Scenario, adapt: str = "skip") -> DeepModel:
+def pretrained_deep(scenario: Scenario, adapt: str = "skip", sensitivity: bool = False) -> DeepModel:
     """The deep SSSM for a scenario's base plant: the shipped checkpoint for the default plant,
     otherwise trained on first use and cached under $CFDASH_CACHE or ~/.cache/cfdash. A fresh model
     (own parameters) on each call, because adaptation mutates it."""
     d = scenario.to_dict()
     d["shifts"] = []  # the model never sees data from after a shift
     params, meta = _load_for(tuple(plant_key(scenario)), json.dumps(d))
-    return DeepModel(params, meta, adapt=adapt)
+    return DeepModel(params, meta, adapt=adapt, sensitivity=sensitivity)
 
 
 # ------------------------------------------------------------------------------------ calibration
@@ -800,6 +811,7 @@ def _train(torch, scenario, cfg, progress, history, fit_linear):
             bar.update(1)
         hist.append({"epoch": cfg.epochs + ep, "stage": "encoder", "elbo_train": acc / iters_per_epoch,
                      "elbo_heldout": held_elbo()})
+        bar.set_postfix(stage="encoder", elbo=f"{acc / iters_per_epoch:.3f}", heldout=f"{hist[-1]['elbo_heldout']:.3f}")
     bar.close()
     out: dict[str, np.ndarray] = {}
     for name, h in heads.items():
