@@ -150,7 +150,8 @@ class _Command:
 class _Run:
     """The state of one run, shared by its worker (the only writer) and readers."""
 
-    def __init__(self, run_id: str, spec: dict, scenario: Scenario, data_dir: str, scenario_spec: dict):
+    def __init__(self, run_id: str, spec: dict, scenario: Scenario | None, data_dir: str, scenario_spec: dict,
+                 store: TelemetryStore | None = None):
         self.id = run_id
         self.spec = spec
         self.scenario = scenario
@@ -166,7 +167,7 @@ class _Run:
         self.lock = threading.RLock()          # held by the worker during a step; readers of the loop take it
         self.subscribers: dict[int, Callback] = {}
         self.sub_lock = threading.Lock()
-        self.store = TelemetryStore(os.path.join(data_dir, f"{run_id}.jsonl"))
+        self.store = store if store is not None else TelemetryStore(os.path.join(data_dir, f"{run_id}.jsonl"))
         self.rrd_path = os.path.join(data_dir, f"{run_id}.rrd")
         self.meta_path = os.path.join(data_dir, f"{run_id}.json")
         self.recorder: Any = None
@@ -246,6 +247,42 @@ class _Run:
             m = json.loads(encode(self.loop.metrics.compute()))
             self._metrics, self._metrics_at, self._metrics_t = m, now, self.t
         return m
+
+    def write_meta(self, state: str | None = None) -> None:
+        """<id>.json: the summary and the scenario, written at the start and at the end of the run."""
+        try:
+            tmp = self.meta_path + ".tmp"
+            with open(tmp, "w") as f:
+                f.write(encode({**self.summary(with_metrics=False), "state": state or self.state,
+                                "scenario_spec": self.scenario_spec}))
+            os.replace(tmp, self.meta_path)
+        except OSError:
+            log.exception("run %s: could not write %s", self.id, self.meta_path)
+
+    @classmethod
+    def archived(cls, meta: dict, data_dir: str) -> _Run:
+        """A run of an earlier service process, from its <id>.json (read-only: telemetry and recording)."""
+        rid = meta["id"]
+        if not isinstance(rid, str) or not rid.isalnum():
+            raise ValueError(f"id: not a run id: {rid!r}")
+        spec = {k: meta.get(k) for k in ("scenario", "controller", "model", "seed", "steps", "rate_hz")}
+        jsonl = os.path.join(data_dir, f"{rid}.jsonl")
+        store = TelemetryStore.reopen(jsonl) if os.path.exists(jsonl) else None
+        if store is None:
+            raise ValueError(f"{rid}: no telemetry file")
+        r = cls(rid, spec, None, data_dir, meta.get("scenario_spec") or {}, store=store)
+        r.state = meta.get("state", "stopped")
+        r.error = meta.get("error")
+        if r.state not in FINAL:   # the process ended without closing the run (killed)
+            r.state = "stopped"
+            r.error = r.error or "the service ended without stopping this run (killed?); recording has no footer"
+        r.t = len(store)
+        r._metrics = meta.get("metrics")
+        r.paired_with = meta.get("paired_with")
+        r.shifts = list(meta.get("shifts") or [])
+        r.created = float(meta.get("created") or 0.0)
+        r.ended = meta.get("ended")
+        return r
 
     def summary(self, with_metrics: bool = True) -> dict:
         return {"id": self.id, "state": self.state, "t": self.t,
@@ -438,11 +475,12 @@ class RunManager:
         rerun_grpc_port: first port of a pool of `max_runs` ports; each active run then also serves
             its recording live on 127.0.0.1 (None: no live gRPC).
         loop_factory: builds the `ClosedLoop` of a run (tests inject failures through it).
+        load_existing: list the runs found in the data dir (earlier processes) as finished history.
     """
 
     def __init__(self, data_dir: str, max_runs: int = 8, record: bool = True,
                  rerun_grpc_port: int | None = None, max_history: int = 1000,
-                 loop_factory: Callable[..., Any] | None = None):
+                 loop_factory: Callable[..., Any] | None = None, load_existing: bool = True):
         if max_runs < 1:
             raise ValueError(f"max_runs: must be >= 1, got {max_runs}")
         self.data_dir = os.path.abspath(data_dir)
@@ -458,6 +496,29 @@ class RunManager:
         self._loop_factory = loop_factory or self._default_loop
         self._closed = False
         self._next_sub = 0
+        if load_existing:
+            self._load_archive()
+
+    def _load_archive(self) -> None:
+        """List the runs of earlier service processes found in the data dir (finished, stopped or
+        failed; a run whose process was killed shows as stopped, with a note in `error`)."""
+        import glob
+
+        metas = []
+        for p in glob.glob(os.path.join(self.data_dir, "*.json")):
+            try:
+                with open(p) as f:
+                    metas.append(json.load(f))
+            except (OSError, ValueError):
+                log.warning("data dir: skipping unreadable %s", p)
+        for meta in sorted((m for m in metas if isinstance(m, dict)), key=lambda m: m.get("created") or 0):
+            try:
+                r = _Run.archived(meta, self.data_dir)
+            except (KeyError, ValueError, OSError) as e:
+                log.warning("data dir: skipping run %s: %s", meta.get("id"), e)
+                continue
+            self._runs[r.id] = r
+        self._trim_history()
 
     # ----------------------------------------------------------------- helpers
     @staticmethod
@@ -502,12 +563,7 @@ class RunManager:
             with self._lock:
                 self._free_ports.append(run.grpc_port)
             run.grpc_port = None
-        try:
-            with open(run.meta_path, "w") as f:
-                f.write(encode({**run.summary(with_metrics=False), "state": state or run.state,
-                                "scenario_spec": run.scenario_spec}))
-        except OSError:
-            log.exception("run %s: could not write %s", run.id, run.meta_path)
+        run.write_meta(state)
 
     def _worker_done(self, w: _Worker) -> None:
         with self._lock:
@@ -574,6 +630,7 @@ class RunManager:
             for r in runs:
                 self._runs[r.id] = r
                 self._workers[r.id] = w
+                r.write_meta()
             w.start()
         return [r.id for r in runs]
 

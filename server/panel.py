@@ -161,6 +161,7 @@ class Panel:
         self._last_version: tuple = ()
         self._last_runlist = 0.0
         self._next_push = 0.0
+        self._rows, self._base_rows = pv.RowCache(), pv.RowCache()
         self._stop = threading.Event()
         self._build()
         self._thread = threading.Thread(target=self._loop, name="cfdash-panel", daemon=True)
@@ -406,16 +407,17 @@ class Panel:
         self._last_version = key
         self._dirty = False
         self.h_msg.content = getattr(self, "_msg", "")
-        base_by_t = {int(r["t"]): r for r in base_recs} if self.base is not None else None
         t0 = time.perf_counter()
         if recs:
             with self.server.atomic():
-                for ch in pv.CHARTS:
-                    self.h_charts[ch.key].data = pv.chart_data(ch, recs, base_by_t, shifts)
+                data = pv.all_chart_data(recs, base_recs if self.base is not None else None, shifts,
+                                         self._rows, self._base_rows)
+                for key, d in data.items():
+                    self.h_charts[key].data = d
                 self._draw_scene(recs, base_recs)
         self._draw_status(recs)
-        # Keep the panel under ~MAX_DUTY of one core so it never slows the runs down: a 2000-step
-        # window costs ~24 ms to rebuild, which then updates at ~4 Hz instead of UPDATE_HZ.
+        # Keep the panel under ~MAX_DUTY of one core so it never slows the runs down (see
+        # benchmarks/panel_push.py for what a push costs per window size).
         cost = time.perf_counter() - t0
         self._next_push = time.monotonic() + cost * (1.0 / MAX_DUTY - 1.0)
 
@@ -451,6 +453,7 @@ class Panel:
             if f is not None:
                 f.close()
         self.feed = self.base = None
+        self._rows, self._base_rows = pv.RowCache(), pv.RowCache()
         self._last_version = ()
         self._dirty = True
         if run_id is None:

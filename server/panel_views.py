@@ -150,22 +150,73 @@ def marker(t: np.ndarray, shift_times: list[int]) -> np.ndarray:
     return m
 
 
+# Every line of every chart is one column of a per-record row, computed once per record (RowCache):
+# re-extracting a 2000-step window for 45 series at each push cost ~50 ms; stacking cached rows ~2 ms.
+COLUMNS: tuple[tuple[str, int, Line], ...] = tuple((ch.key, j, ln) for ch in CHARTS for j, ln in enumerate(ch.lines))
+_COL = {(key, j): c for c, (key, j, _ln) in enumerate(COLUMNS)}
+
+
+def record_row(rec: dict | None) -> np.ndarray:
+    """All chart values of one record, in COLUMNS order (NaN where the record lacks one)."""
+    return np.array([_val(ln.get, rec) for _k, _j, ln in COLUMNS], dtype=float)
+
+
+class RowCache:
+    """record_row per step t, kept for the records of the last window only. One per watched run."""
+
+    def __init__(self) -> None:
+        self._rows: dict[int, np.ndarray] = {}
+
+    def matrix(self, recs: list[dict]) -> np.ndarray:
+        old, new = self._rows, {}
+        for r in recs:
+            t = int(r["t"])
+            row = old.get(t)
+            new[t] = row if row is not None else record_row(r)
+        self._rows = new
+        if not recs:
+            return np.zeros((0, len(COLUMNS)))
+        return np.stack([new[int(r["t"])] for r in recs])
+
+    def rows_for(self, ts: np.ndarray) -> np.ndarray:
+        """Rows at the given steps (NaN rows where this run has none), after `matrix`."""
+        nan = np.full(len(COLUMNS), np.nan)
+        return np.stack([self._rows.get(int(t), nan) for t in ts]) if len(ts) else np.zeros((0, len(COLUMNS)))
+
+
+def all_chart_data(recs: list[dict], base_recs: list[dict] | None, shift_times: list[int],
+                   rows: RowCache | None = None, base_rows: RowCache | None = None) -> dict[str, tuple]:
+    """{chart key: uPlot data tuple (t, one array per line, marker)} for a window of records.
+
+    `base_recs` are the paired baseline run's records (None: no baseline; its hidden series are
+    zeros, since non-finite values in a hidden series can still upset uPlot's auto-range).
+    """
+    rows = rows or RowCache()
+    M = rows.matrix(recs)
+    t = np.array([r["t"] for r in recs], dtype=float)
+    if base_recs is not None:
+        base_rows = base_rows or RowCache()
+        base_rows.matrix(base_recs)
+        B = base_rows.rows_for(t)
+    else:
+        B = np.zeros_like(M)
+    mark = marker(t, shift_times)
+    out = {}
+    for ch in CHARTS:
+        cols = [t]
+        for j, ln in enumerate(ch.lines):
+            c = _COL[(ch.key, j)]
+            cols.append(np.ascontiguousarray((B if ln.baseline else M)[:, c]))
+        cols.append(mark)
+        out[ch.key] = tuple(cols)
+    return out
+
+
 def chart_data(chart: Chart, recs: list[dict], base_by_t: dict[int, dict] | None,
                shift_times: list[int]) -> tuple[np.ndarray, ...]:
-    """The uPlot data tuple (t, one array per line, marker) for a window of records."""
-    t = np.array([r["t"] for r in recs], dtype=float)
-    cols: list[np.ndarray] = [t]
-    for ln in chart.lines:
-        if ln.baseline:
-            if base_by_t is None:
-                # Hidden series still needs finite numbers or uPlot's auto-range can break.
-                cols.append(np.zeros(len(recs)))
-                continue
-            cols.append(np.array([_val(ln.get, base_by_t.get(int(r["t"]))) for r in recs], dtype=float))
-        else:
-            cols.append(np.array([_val(ln.get, r) for r in recs], dtype=float))
-    cols.append(marker(t, shift_times))
-    return tuple(cols)
+    """The uPlot data tuple of one chart (see all_chart_data); `base_by_t` maps t -> baseline record."""
+    base = None if base_by_t is None else list(base_by_t.values())
+    return all_chart_data(recs, base, shift_times)[chart.key]
 
 
 # ----------------------------------------------------------------------------- phase plane

@@ -86,6 +86,31 @@ class TelemetryStore:
         self._lock = threading.Lock()
         self._closed = False
 
+    @classmethod
+    def reopen(cls, path: str, index_every: int = 64) -> TelemetryStore:
+        """A read-only store over an existing file (a run of an earlier service process). Only
+        complete lines count: a process killed mid-write leaves at most a partial last line."""
+        st = cls.__new__(cls)
+        st.path, st.index_every, st.flush_sec = path, index_every, 0.0
+        st._f = None
+        st._ring = deque(maxlen=1)
+        st._index = array("q")
+        st._lock = threading.Lock()
+        st._closed = True
+        count = pos = 0
+        with open(path, "rb") as f:
+            for line in f:
+                if not line.endswith(b"\n"):
+                    break
+                if count % index_every == 0:
+                    st._index.append(pos)
+                pos += len(line)
+                count += 1
+        st._count = st._flushed_count = count
+        st._pos = pos
+        st._last_flush = 0.0
+        return st
+
     def __len__(self) -> int:
         return self._count
 

@@ -91,6 +91,18 @@ def test_sigterm_stops_runs_and_closes_their_files(tmp_path):
     lines = (srv.data_dir / f"{rid}.jsonl").read_text().splitlines()
     assert len(lines) == meta["t"] and json.loads(lines[-1])["t"] == meta["t"] - 1
     assert len(scalars_by_step(str(srv.data_dir / f"{rid}.rrd"), "/timeseries/state/x")) == meta["t"]
+    # a new service on the same data dir lists the run, pages its telemetry, serves its recording
+    srv2 = start_server(srv.data_dir, "--no-demo")
+    try:
+        c2 = srv2.client()
+        run = c2.get(f"/runs/{rid}").json()
+        assert run["state"] == "stopped" and run["t"] == meta["t"] and run["metrics"] == meta["metrics"]
+        assert [r["t"] for r in c2.get(f"/runs/{rid}/telemetry", params={"since": 10, "limit": 5}).json()] == \
+            list(range(10, 15))
+        assert c2.get(f"/runs/{rid}/recording.rrd").content == (srv.data_dir / f"{rid}.rrd").read_bytes()
+        assert c2.post(f"/runs/{rid}/resume").status_code == 409
+    finally:
+        stop_server(srv2)
 
 
 def test_sigkill_mid_run_leaves_a_readable_recording(tmp_path):
@@ -108,6 +120,12 @@ def test_sigkill_mid_run_leaves_a_readable_recording(tmp_path):
     for t, x in xs.items():
         if t < len(ok):
             assert ok[t]["x"] == x
+    srv2 = start_server(srv.data_dir, "--no-demo")
+    try:
+        run = srv2.client().get(f"/runs/{rid}").json()
+        assert run["state"] == "stopped" and "killed" in run["error"] and run["t"] == len(ok)
+    finally:
+        stop_server(srv2)
 
 
 def test_demo_run_starts_by_default_and_is_paced(tmp_path):

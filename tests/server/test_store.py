@@ -37,3 +37,17 @@ def test_memory_is_bounded_the_ring_keeps_only_the_newest(tmp_path):
     assert len(st._index) == 10_000 // 64 + 1
     assert json.loads(st.read(9_999, 1)[0]) == {"t": 9_999}
     assert json.loads(st.read(4_321, 1)[0]) == {"t": 4_321}
+
+
+def test_reopen_reads_complete_lines_only(tmp_path):
+    p = tmp_path / "t.jsonl"
+    st = TelemetryStore(str(p), ring=4, index_every=3)
+    for i in range(50):
+        st.append({"t": i})
+    st.close()
+    with open(p, "ab") as f:
+        f.write(b'{"t":50,"x":[1.0,')          # what a SIGKILL mid-write leaves
+    ro = TelemetryStore.reopen(str(p), index_every=3)
+    assert len(ro) == 50
+    assert [json.loads(s)["t"] for s in ro.read(44, 100)] == list(range(44, 50))
+    assert [json.loads(s)["t"] for s in ro.read(7, 4)] == [7, 8, 9, 10]
