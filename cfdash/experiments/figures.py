@@ -76,13 +76,14 @@ def _t(tr: dict[str, np.ndarray]) -> np.ndarray:
     return np.arange(tr["x1"].shape[1])
 
 
-def _finish(fig, axes, path: str, title: str, scenario: Scenario, n: int) -> str:
+def _finish(fig, axes, path: str, title: str, scenario: Scenario, n: int, note: str = "") -> str:
     axes = list(np.atleast_1d(axes))
     for ax in axes:
         ax.grid(alpha=0.3)
         ax.set_xlim(0, scenario.steps - 1)
     axes[-1].set_xlabel("step t")
-    axes[0].set_title(f"{title}\n{scenario.name}: mean over {n} seeds, band {BAND[0]}-{BAND[1]} %", fontsize=9)
+    extra = f", {note}" if note else ""
+    axes[0].set_title(f"{title}\n{scenario.name}{extra}: mean over {n} seeds, band {BAND[0]}-{BAND[1]} %", fontsize=9)
     fig.tight_layout()
     fig.savefig(path, dpi=120)
     _plt().close(fig)
@@ -99,7 +100,7 @@ def _legend(ax, **kw) -> None:
 # ----------------------------------------------------------------------------- figure kinds
 
 
-def tracking(path: str, sc: Scenario, tr: Traces, ctrl: str = "cf") -> str:
+def tracking(path: str, sc: Scenario, tr: Traces, ctrl: str = "cf", note: str = "") -> str:
     plt = _plt()
     d = tr[ctrl]
     t = _t(d)
@@ -114,10 +115,10 @@ def tracking(path: str, sc: Scenario, tr: Traces, ctrl: str = "cf") -> str:
     mark_shift(ax[1], sc)
     ax[1].set_ylabel("$x_2$")
     _legend(ax[1], loc="lower left")
-    return _finish(fig, ax, path, "Tracking response (true state)", sc, d["x1"].shape[0])
+    return _finish(fig, ax, path, "Tracking response (true state)", sc, d["x1"].shape[0], note)
 
 
-def control(path: str, sc: Scenario, tr: Traces, ctrl: str = "cf") -> str:
+def control(path: str, sc: Scenario, tr: Traces, ctrl: str = "cf", note: str = "") -> str:
     plt = _plt()
     d = tr[ctrl]
     t = _t(d)
@@ -129,10 +130,10 @@ def control(path: str, sc: Scenario, tr: Traces, ctrl: str = "cf") -> str:
     ax.set_ylim(-1.15 * sc.u_max, 1.15 * sc.u_max)
     ax.set_ylabel("$u_t$")
     _legend(ax, loc="lower left", ncol=3)
-    return _finish(fig, ax, path, "Control input", sc, d["u"].shape[0])
+    return _finish(fig, ax, path, "Control input", sc, d["u"].shape[0], note)
 
 
-def surprise(path: str, sc: Scenario, tr: Traces, ctrl: str = "cf", with_cfi: bool = False) -> str:
+def surprise(path: str, sc: Scenario, tr: Traces, ctrl: str = "cf", with_cfi: bool = False, note: str = "") -> str:
     """S_t (raw, -log p), the normalised surprise, alpha_t and optionally CFI_t, stacked."""
     plt = _plt()
     d = tr[ctrl]
@@ -154,10 +155,10 @@ def surprise(path: str, sc: Scenario, tr: Traces, ctrl: str = "cf", with_cfi: bo
         mark_shift(a, sc)
         _legend(a, loc="upper left")
     title = "Surprise and bounded learning" if with_cfi else "Surprise $S_t$ and step size $\\alpha_t$"
-    return _finish(fig, ax, path, f"{title} ({_label(ctrl)})", sc, d["s_raw"].shape[0])
+    return _finish(fig, ax, path, f"{title} ({_label(ctrl)})", sc, d["s_raw"].shape[0], note)
 
 
-def cfi(path: str, sc: Scenario, tr: Traces, ctrls: tuple[str, ...] = ("cf",)) -> str:
+def cfi(path: str, sc: Scenario, tr: Traces, ctrls: tuple[str, ...] = ("cf",), note: str = "") -> str:
     plt = _plt()
     fig, ax = plt.subplots(figsize=(8.6, 3.2))
     n = 0
@@ -171,10 +172,11 @@ def cfi(path: str, sc: Scenario, tr: Traces, ctrls: tuple[str, ...] = ("cf",)) -
     ax.set_ylim(-0.05, top)
     ax.set_ylabel("CFI$_t = \\|\\theta_{t+1}-\\theta_t\\| / \\epsilon$")
     _legend(ax, loc="upper left", ncol=3)
-    return _finish(fig, ax, path, "Cognitive-flexibility index", sc, n)
+    return _finish(fig, ax, path, "Cognitive-flexibility index", sc, n, note)
 
 
-def safety(path: str, sc: Scenario, tr: Traces, ctrls: tuple[str, ...] = ("cf",), title: str = "Safety") -> str:
+def safety(path: str, sc: Scenario, tr: Traces, ctrls: tuple[str, ...] = ("cf",), title: str = "Safety",
+           note: str = "") -> str:
     """|x_i| against x_max,i (red) and the tightened bound x_max,i - beta_i (dashed, per controller)."""
     plt = _plt()
     fig, ax = plt.subplots(2, 1, figsize=(8.6, 4.8), sharex=True)
@@ -186,7 +188,7 @@ def safety(path: str, sc: Scenario, tr: Traces, ctrls: tuple[str, ...] = ("cf",)
             t = _t(d)
             n = d["x1"].shape[0]
             band(a, t, np.abs(d[f"x{i + 1}"]), _color(c), f"$|x_{i + 1}|$ ({_label(c)})", ls=STYLES.get(c, "-"))
-            if np.any(d[f"xt{i + 1}"] < sc.x_max[i] - 1e-9):
+            if np.any(d[f"xt{i + 1}"] < sc.x_max[i] - 1e-5):  # traces are float32
                 a.plot(t, d[f"xt{i + 1}"].mean(axis=0), color=_color(c), ls="--", lw=0.9,
                        label=f"tightened bound ({_label(c)})")
         a.axhline(sc.x_max[i], color="r", lw=1.4, label=f"$x_{{max,{i + 1}}}$ = {sc.x_max[i]:g}")
@@ -196,10 +198,11 @@ def safety(path: str, sc: Scenario, tr: Traces, ctrls: tuple[str, ...] = ("cf",)
         a.set_ylim(0, max(1.12 * sc.x_max[i], 1.05 * peak))
         a.set_ylabel(f"$|x_{i + 1}|$")
         _legend(a, loc="lower left", ncol=3)
-    return _finish(fig, ax, path, title, sc, n)
+    return _finish(fig, ax, path, title, sc, n, note)
 
 
-def compare(path: str, sc: Scenario, tr: Traces, ctrls: tuple[str, ...], title: str = "Comparison") -> str:
+def compare(path: str, sc: Scenario, tr: Traces, ctrls: tuple[str, ...], title: str = "Comparison",
+            note: str = "") -> str:
     """Top: x1 against r (means); bottom: rolling RMSE of x1 - r (window ROLL) with bands."""
     plt = _plt()
     fig, ax = plt.subplots(2, 1, figsize=(8.6, 5.0), sharex=True, gridspec_kw={"height_ratios": [1, 1.2]})
@@ -222,36 +225,36 @@ def compare(path: str, sc: Scenario, tr: Traces, ctrls: tuple[str, ...], title: 
     for a in ax:
         mark_shift(a, sc)
     _legend(ax[0])
-    return _finish(fig, ax, path, title, sc, n)
+    return _finish(fig, ax, path, title, sc, n, note)
 
 
 # ----------------------------------------------------------------------------- the paper's set
 
-FigureFn = Callable[[str, Scenario, Traces], str]
+FigureFn = Callable[[str, Scenario, Traces, str], str]  # (path, scenario, traces, note) -> path
 
 # name -> (scenario, controllers whose traces it needs, how to draw it)
 FIGURES: dict[str, tuple[str, tuple[str, ...], FigureFn]] = {
-    "S1a-tracking": ("abrupt", ("cf",), tracking),
-    "S1b-control": ("abrupt", ("cf",), control),
-    "S1c-surprise": ("abrupt", ("cf",), surprise),
-    "S1d-cfi": ("abrupt", ("cf",), cfi),
-    "S1e-safety": ("abrupt", ("cf",), safety),
+    "S1a-tracking": ("abrupt", ("cf",), lambda p, s, t, n: tracking(p, s, t, note=n)),
+    "S1b-control": ("abrupt", ("cf",), lambda p, s, t, n: control(p, s, t, note=n)),
+    "S1c-surprise": ("abrupt", ("cf",), lambda p, s, t, n: surprise(p, s, t, note=n)),
+    "S1d-cfi": ("abrupt", ("cf",), lambda p, s, t, n: cfi(p, s, t, note=n)),
+    "S1e-safety": ("abrupt", ("cf",), lambda p, s, t, n: safety(p, s, t, note=n)),
     "S1f-compare": ("abrupt", ("nominal", "robust", "cf"),
-                    lambda p, s, t: compare(p, s, t, ("nominal", "robust", "cf"), "Comparison")),
-    "S2a-tracking": ("obs-drift", ("cf",), tracking),
-    "S2b-surprise": ("obs-drift", ("cf",), lambda p, s, t: surprise(p, s, t, with_cfi=True)),
-    "S2c-safety": ("obs-drift", ("cf",), lambda p, s, t: safety(p, s, t, title="Safety feasibility")),
+                    lambda p, s, t, n: compare(p, s, t, ("nominal", "robust", "cf"), "Comparison", note=n)),
+    "S2a-tracking": ("obs-drift", ("cf",), lambda p, s, t, n: tracking(p, s, t, note=n)),
+    "S2b-surprise": ("obs-drift", ("cf",), lambda p, s, t, n: surprise(p, s, t, with_cfi=True, note=n)),
+    "S2c-safety": ("obs-drift", ("cf",), lambda p, s, t, n: safety(p, s, t, title="Safety feasibility", note=n)),
     "S2d-compare": ("obs-drift", ("nominal", "robust", "fixed", "cf", "cf-no-ratelimit", "cf-no-tightening"),
-                    lambda p, s, t: compare(p, s, t, ("nominal", "robust", "fixed", "cf-no-ratelimit",
+                    lambda p, s, t, n: compare(p, s, t, ("nominal", "robust", "fixed", "cf-no-ratelimit",
                                                       "cf-no-tightening", "cf"),
-                                            "Tracking comparison with baselines and ablations")),
+                                            "Tracking comparison with baselines and ablations", note=n)),
     "S3a-compare": ("gradual", ("nominal", "robust", "cf"),
-                    lambda p, s, t: compare(p, s, t, ("nominal", "robust", "cf"), "Baseline comparison")),
-    "S3b-cfi": ("gradual", ("cf",), cfi),
+                    lambda p, s, t, n: compare(p, s, t, ("nominal", "robust", "cf"), "Baseline comparison", note=n)),
+    "S3b-cfi": ("gradual", ("cf",), lambda p, s, t, n: cfi(p, s, t, note=n)),
     # not in the paper: the safety-active scenario, where tightening matters
     "S4a-tight-safety": ("abrupt-tight", ("nominal", "robust", "cf", "cf-no-tightening"),
-                         lambda p, s, t: safety(p, s, t, ("nominal", "cf-no-tightening", "robust", "cf"),
-                                                "Safety with active constraints (not in the paper)")),
+                         lambda p, s, t, n: safety(p, s, t, ("nominal", "cf-no-tightening", "robust", "cf"),
+                                                "Safety with active constraints (not in the paper)", note=n)),
 }
 
 
@@ -278,11 +281,11 @@ def load_traces(path: str) -> dict[str, Traces]:
     return out
 
 
-def make_all(out_dir: str, scenarios: dict[str, Scenario], traces: dict[str, Traces]) -> list[str]:
+def make_all(out_dir: str, scenarios: dict[str, Scenario], traces: dict[str, Traces], note: str = "") -> list[str]:
     """Write every figure whose traces are present; returns the paths written."""
     os.makedirs(out_dir, exist_ok=True)
     paths = []
     for name, (scn, ctrls, fn) in FIGURES.items():
         if scn in traces and all(c in traces[scn] for c in ctrls):
-            paths.append(fn(os.path.join(out_dir, f"{name}.png"), scenarios[scn], traces[scn]))
+            paths.append(fn(os.path.join(out_dir, f"{name}.png"), scenarios[scn], traces[scn], note))
     return paths

@@ -502,9 +502,10 @@ def main(args: argparse.Namespace) -> int:
         from ..core.scenario import parse_scenario
 
         with open(os.path.join(out, "results.json")) as f:
-            specs = json.load(f)["scenario_specs"]
-        scenarios = {n: parse_scenario(d) for n, d in specs.items()}
-        paths = figures.make_all(out, scenarios, figures.load_traces(os.path.join(out, "traces.npz")))
+            old = json.load(f)
+        scenarios = {n: parse_scenario(d) for n, d in old["scenario_specs"].items()}
+        paths = figures.make_all(out, scenarios, figures.load_traces(os.path.join(out, "traces.npz")),
+                                 note=f"model {old['meta']['model']}")
         log.info("redrew %d figures in %s", len(paths), out)
         return 0
     warm_models(list(scenarios.values()), [args.model])
@@ -529,7 +530,7 @@ def main(args: argparse.Namespace) -> int:
     del results
     agg = aggregate(scenarios, seeds, raw)
     cl = claims(agg, traces)
-    fig_paths = figures.make_all(out, scenarios, traces)
+    fig_paths = figures.make_all(out, scenarios, traces, note=f"model {args.model}")
     figures.save_traces(os.path.join(out, "traces.npz"), traces)
     rrd = _recordings(out, scenarios, args) if not args.no_rrd else {s: None for s in TABLE_SCENARIOS}
     wall = time.perf_counter() - t_start
