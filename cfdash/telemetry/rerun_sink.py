@@ -138,8 +138,12 @@ class RerunSink:
     `__call__`/`on_shift`, a shutdown path may call `close()` from another thread.
     """
 
-    flush_every = 128
-    flush_sec = 0.25
+    # Every chunk sent costs ~850 bytes of RAM until close (the footer's manifest), so batches are
+    # large: 256 steps, or 5 s (0.25 s when a live viewer may be watching). At 20 Hz that is about
+    # 90 bytes per step; at full speed about 40.
+    flush_every = 256
+    flush_sec = 5.0
+    live_flush_sec = 0.25
 
     def __init__(self, path: str, run_id: str, scenario: Scenario, controller: str,
                  live_grpc_port: int | None = None):
@@ -159,8 +163,11 @@ class RerunSink:
         rec = rr.RecordingStream(APP_ID, recording_id=run_id, make_default=False, make_thread_default=False)
         sinks: list[Any] = [rr.FileSink(path)]
         if live_grpc_port is not None:
-            sinks.append(rr.GrpcServerSink(bind_ip="127.0.0.1", port=int(live_grpc_port)))
+            # the server keeps recent data for late viewers: cap it, a run may go on for days
+            sinks.append(rr.GrpcServerSink(bind_ip="127.0.0.1", port=int(live_grpc_port),
+                                           server_memory_limit="64MiB"))
             self.live_url = f"rerun+http://127.0.0.1:{int(live_grpc_port)}/proxy"
+            self.flush_sec = self.live_flush_sec
         rec.set_sinks(*sinks, default_blueprint=default_blueprint())
         self._rec = rec
         self._log_static(scenario, controller)
