@@ -82,6 +82,7 @@ class AdaptStep:
     cfi: float
     drift: float
     grad_norm: float
+    delta_norm: float   # ||Delta_t||, the update direction before alpha and the rate limit
     limited: bool
 
 
@@ -149,7 +150,8 @@ class Adapter:
         eta = self.eta(t)
         alpha = eta / (1.0 + s.norm) if c.policy == "theorem1" else eta
         step = alpha * delta
-        n = float(np.linalg.norm(step))
+        dn = float(np.linalg.norm(delta))
+        n = alpha * dn
         limited = False
         if c.rate_limit and n > c.epsilon:
             step *= c.epsilon / n
@@ -157,7 +159,7 @@ class Adapter:
             limited = True
         model.set_params(theta + step)
         return AdaptStep(alpha=alpha, eta=eta, cfi=n / c.epsilon, drift=n,
-                         grad_norm=float(np.linalg.norm(gi.grad)), limited=limited)
+                         grad_norm=float(np.linalg.norm(gi.grad)), delta_norm=dn, limited=limited)
 
 
 @dataclass(frozen=True)

@@ -10,6 +10,7 @@ optional adaptation -> tightening -> BMPC. They differ only in their settings:
     cf                adaptation + rate limit + uncertainty/surprise tightening (the full method)
     cf-no-ratelimit   cf without the projection ||dtheta|| <= epsilon
     cf-no-tightening  cf without any tightening
+    cf-theorem1       cf with the paper's Theorem-1 step size alpha_t = eta_t / (1 + S_t)
 
 No controller is told the scenario's name, its shifts or their times: it sees y, r and the bounds.
 """
@@ -59,6 +60,8 @@ CONTROLLERS: dict[str, ControllerSpec] = {
     "cf-no-ratelimit": ControllerSpec("cf-no-ratelimit", "Ablation: cf without the CFI rate limit.",
                                       adapt=replace(CF_ADAPT, rate_limit=False), tighten=CF_TIGHT,
                                       hypotheses=CF_HYP),
+    "cf-theorem1": ControllerSpec("cf-theorem1", "cf with the paper's Theorem-1 step alpha_t = eta_t / (1 + S_t).",
+                                  adapt=replace(CF_ADAPT, policy="theorem1"), tighten=CF_TIGHT, hypotheses=CF_HYP),
     "cf-no-tightening": ControllerSpec("cf-no-tightening", "Ablation: cf without any constraint tightening.",
                                        adapt=CF_ADAPT, hypotheses=CF_HYP),
 }
@@ -80,6 +83,8 @@ class ControlOutput:
     eta: float
     cfi: float
     drift: float
+    delta_norm: float
+    hypothesis: str | None
     beta: np.ndarray          # (N, nx)
     x_plan: np.ndarray        # (N, nx) physical plan x_1..x_N
     u_plan: np.ndarray        # (N,)
@@ -148,7 +153,7 @@ class Controller:
         logp, _, maha = gauss_logpdf(y - pred.o_mean, pred.o_cov)
         s = self.monitor.observe(logp, maha, len(y))
         t1 = time.perf_counter()
-        alpha = eta = cfi = drift = 0.0
+        alpha = eta = cfi = drift = dnorm = 0.0
         if self.adapter is not None and self.belief is not None:
             active, anchor = None, None
             if self.bank is not None:
@@ -160,7 +165,7 @@ class Controller:
                 active = self.bank.active()
                 anchor = self.bank.target()
             a = self.adapter.step(m, self.belief, self.u_prev, y, t - 1, s, active, anchor)
-            alpha, eta, cfi, drift = a.alpha, a.eta, a.cfi, a.drift
+            alpha, eta, cfi, drift, dnorm = a.alpha, a.eta, a.cfi, a.drift, a.delta_norm
             pred = predict(m, self.belief, self.u_prev, t - 1)   # re-predict under theta[t+1]
         t2 = time.perf_counter()
         self.belief = update(m, pred, y)
@@ -193,7 +198,7 @@ class Controller:
                   "qp_build_us": (t4 - t3) * 1e6 - res.solve_us, "qp_solve_us": res.solve_us,
                   "total_us": (t4 - t0) * 1e6}
         return ControlOutput(u=res.u, belief=b, x_hat=x_hat, surprise=s, alpha=alpha, eta=eta, cfi=cfi,
-                             drift=drift, beta=beta, x_plan=x_plan, u_plan=res.u_plan,
+                             drift=drift, delta_norm=dnorm, hypothesis=self.hypothesis, beta=beta, x_plan=x_plan, u_plan=res.u_plan,
                              qp_status=res.status, qp_ok=res.ok, qp_iters=res.iters, fallback=res.fallback,
                              timing=timing)
 

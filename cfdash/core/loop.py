@@ -81,6 +81,7 @@ class ClosedLoop:
             "surprise": _r(out.surprise.raw), "surprise_norm": _r(out.surprise.norm),
             "surprise_smoothed": _r(out.surprise.smoothed),
             "alpha": _r(out.alpha), "eta": _r(out.eta), "cfi": _r(out.cfi), "drift": _r(out.drift),
+            "delta_norm": _r(out.delta_norm), "hypothesis": out.hypothesis,
             "beta": beta1.tolist(),
             "bounds": {"x_max": sc.x_max.tolist(), "u_max": sc.u_max,
                        "x_tight": (sc.x_max - beta1).tolist()},

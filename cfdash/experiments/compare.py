@@ -44,10 +44,25 @@ def _one(args: tuple[Scenario, str, str, int, int | None]) -> dict:
     return run_closed_loop(sc, ctrl, model, seed, steps).metrics
 
 
+COUNT_KEYS = ("violations", "qp_failures")
+
+
 def mean_metrics(per_seed: list[dict]) -> dict:
-    """Mean over seeds; lists element-wise; None when any seed has None (e.g. recovery never reached)."""
+    """Mean over seeds; lists element-wise; None when any seed has None (e.g. recovery never reached).
+
+    Counts stay integers as the contract wants: `violations` and `qp_failures` are the worst seed's
+    count, and `violations_total`, `violations_mean`, `qp_failures_total` are added beside them.
+    """
     out: dict[str, Any] = {}
+    for k in COUNT_KEYS:
+        vals = [int(m.get(k) or 0) for m in per_seed]
+        out[k] = max(vals)
+        out[f"{k}_total"] = sum(vals)
+        if k == "violations":
+            out["violations_mean"] = float(np.mean(vals))
     for k in METRIC_KEYS:
+        if k in COUNT_KEYS:
+            continue
         vals = [m.get(k) for m in per_seed]
         if any(v is None for v in vals):
             out[k] = None  # e.g. a seed that never recovered: no honest mean
