@@ -19,6 +19,7 @@ Threads (viser: tab removal and other structure changes are not thread-safe):
 
 from __future__ import annotations
 
+import functools
 import json
 import logging
 import threading
@@ -158,7 +159,7 @@ class Panel:
         self._base_ctl = ""
         self._final_info = False
         self._dirty = True
-        self._last_version: tuple = ()
+        self._last_version: tuple[int, int] | tuple[()] = ()
         self._last_runlist = 0.0
         self._next_push = 0.0
         self._rows, self._base_rows = pv.RowCache(), pv.RowCache()
@@ -286,14 +287,21 @@ class Panel:
             self._user_chose_none = v == NONE
             self._wanted = None if v == NONE else v
 
-        for name, h in (("pause", self.h_pause), ("resume", self.h_resume), ("stop", self.h_stop)):
-            h.on_click(lambda _ev, name=name: self._command(name, None))
-        for key, h in self.h_presets.items():
-            h.on_click(lambda _ev, key=key: self._preset(key))
+        for name, btn in (("pause", self.h_pause), ("resume", self.h_resume), ("stop", self.h_stop)):
+            btn.on_click(functools.partial(self._on_command, name))
+        for key, btn in self.h_presets.items():
+            btn.on_click(functools.partial(self._on_preset, key))
         self.h_apply.on_click(lambda _ev: self._custom())
         self.h_start.on_click(lambda _ev: self._start())
-        for h in (self.h_window, self.h_ell, self.h_trail):
-            h.on_update(lambda _ev: self._mark_dirty())
+        self.h_window.on_update(lambda _ev: self._mark_dirty())
+        self.h_ell.on_update(lambda _ev: self._mark_dirty())
+        self.h_trail.on_update(lambda _ev: self._mark_dirty())
+
+    def _on_command(self, name: str, _ev: Any) -> None:
+        self._command(name, None)
+
+    def _on_preset(self, key: str, _ev: Any) -> None:
+        self._preset(key)
 
     def _mark_dirty(self) -> None:
         self._dirty = True
@@ -399,15 +407,15 @@ class Panel:
         base_recs: list[dict] = []
         if self.base is not None:
             base_recs, _bs, bver = self.base.snapshot(int(self.h_window.value) + 50)
-        key = (ver, bver)
-        if key == self._last_version and not self._dirty:
+        vkey = (ver, bver)
+        if vkey == self._last_version and not self._dirty:
             return
         if time.monotonic() < self._next_push:
             return      # throttled: a later tick pushes (the version stays unseen until then)
-        self._last_version = key
+        self._last_version = vkey
         self._dirty = False
         self.h_msg.content = getattr(self, "_msg", "")
-        t0 = time.perf_counter()
+        t0 = time.thread_time()     # CPU time: waiting for the GIL is not our cost
         if recs:
             with self.server.atomic():
                 data = pv.all_chart_data(recs, base_recs if self.base is not None else None, shifts,
@@ -418,8 +426,8 @@ class Panel:
         self._draw_status(recs)
         # Keep the panel under ~MAX_DUTY of one core so it never slows the runs down (see
         # benchmarks/panel_push.py for what a push costs per window size).
-        cost = time.perf_counter() - t0
-        self._next_push = time.monotonic() + cost * (1.0 / MAX_DUTY - 1.0)
+        cost = time.thread_time() - t0
+        self._next_push = time.monotonic() + min(0.5, cost * (1.0 / MAX_DUTY - 1.0))
 
     def _refresh_runs(self) -> None:
         try:
@@ -432,13 +440,14 @@ class Panel:
         if not self._user_chose_none and self._wanted is None and ids:
             self._wanted = _newest_primary(runs)
         opts = (NONE,) + ids
-        want = self._wanted if self._wanted in ids else (cur if cur in ids else NONE)
+        want: str = self._wanted if self._wanted is not None and self._wanted in ids else (
+            cur if cur is not None and cur in ids else NONE)
         self._programmatic = True
         try:
             if tuple(self.h_run.options) != opts:
                 self.h_run.options = opts
             if self.h_run.value != want:
-                self.h_run.value = want
+                self.h_run.value = want  # type: ignore[misc]
         finally:
             self._programmatic = False
         lines = ["| run | controller | scenario | state | t |", "|---|---|---|---|---|"]

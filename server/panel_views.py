@@ -21,7 +21,7 @@ the first sample at or after each shift time, where it is 1, so the line draws a
 from __future__ import annotations
 
 import math
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -221,7 +221,7 @@ def chart_data(chart: Chart, recs: list[dict], base_by_t: dict[int, dict] | None
 
 # ----------------------------------------------------------------------------- phase plane
 
-def box_segments(half: np.ndarray | list[float], z: float = 0.0) -> np.ndarray:
+def box_segments(half: np.ndarray | Sequence[float], z: float = 0.0) -> np.ndarray:
     """The rectangle |x1| <= half[0], |x2| <= half[1] as 4 line segments, shape (4, 2, 3)."""
     a, b = float(half[0]), float(half[1])
     c = np.array([[-a, -b, z], [a, -b, z], [a, b, z], [-a, b, z]])

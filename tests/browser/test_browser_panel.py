@@ -118,10 +118,12 @@ def test_panel_compare_run_charts_scene_shift_and_controls(service: Service, pag
     with service.api() as c:
         states = _poll(lambda: {c.get(f"/runs/{i}").json()["state"] for i in (cf["id"], base["id"])} == {"paused"})
     assert states, "Pause in the panel did not pause the pair"
-    time.sleep(0.5)
+    with service.api() as c:
+        t_paused = c.get(f"/runs/{cf['id']}").json()["t"]     # the next step to run
+    page.wait_for_function(f"{UPLOTS}[0].chart.data[0].at(-1) === {t_paused - 1}", timeout=5000)
     tp = _charts(page)[0]["t_last"]
     time.sleep(0.8)
-    assert _charts(page)[0]["t_last"] == tp
+    assert _charts(page)[0]["t_last"] == tp == t_paused - 1
     shot(page, "panel_paused")
     page.get_by_role("button", name="Resume", exact=True).click()
     with service.api() as c:
