@@ -22,6 +22,8 @@ for bad input, `ConflictError` for a command the run's state does not allow and 
 
 from __future__ import annotations
 
+import builtins
+import functools
 import json
 import logging
 import math
@@ -69,6 +71,7 @@ class StepRecord(dict):
     """A step record (plain dict) that also carries its encoded JSON in `.json`."""
 
     __slots__ = ("json",)
+    json: str
 
 
 # ----------------------------------------------------------------------------- spec validation
@@ -393,7 +396,8 @@ class _Worker(threading.Thread):
             r.loop = self.loop_factory(r)
         if self.cycle is not None:
             period, _ = self.cycle
-            last = max((s.at for s in self.runs[0].scenario.shifts), default=0)
+            sc = self.runs[0].scenario
+            last = max((s.at for s in sc.shifts), default=0) if sc is not None else 0
             self._cycle_next = last + period
 
     def _step_all(self) -> None:
@@ -449,7 +453,7 @@ class _Worker(threading.Thread):
                 r.metrics(fresh_s=0.0)
             except Exception:  # noqa: BLE001
                 log.exception("run %s: metrics failed", r.id)
-            r.set_state(final, error, before_publish=lambda r=r: self.manager._close_files(r, final))
+            r.set_state(final, error, before_publish=functools.partial(self.manager._close_files, r, final))
             with r.lock:
                 r.loop = None   # a finished run keeps its summary and files, not its controller
         # anyone still waiting for an answer gets a refusal
@@ -526,6 +530,7 @@ class RunManager:
         from cfdash.core.loop import ClosedLoop
 
         s = run.spec
+        assert run.scenario is not None   # only archived runs have none, and they never run
         return ClosedLoop(run.scenario, s["controller"], s["model"], s["seed"], sinks=[_CompositeSink(run)])
 
     def _get(self, run_id: str) -> _Run:
@@ -535,7 +540,7 @@ class RunManager:
         return r
 
     def _open_recorder(self, run: _Run) -> None:
-        if not self.record:
+        if not self.record or run.scenario is None:
             return
         from cfdash.telemetry.rerun_sink import RerunSink
 
@@ -634,7 +639,7 @@ class RunManager:
             w.start()
         return [r.id for r in runs]
 
-    def list(self) -> list[dict]:
+    def list(self) -> builtins.list[dict]:
         """All runs kept in memory, oldest first (metrics: the last computed, may be null)."""
         with self._lock:
             runs = list(self._runs.values())
@@ -689,11 +694,11 @@ class RunManager:
 
         return unsubscribe
 
-    def telemetry(self, run_id: str, since: int = 0, limit: int = 1000) -> list[dict]:
+    def telemetry(self, run_id: str, since: int = 0, limit: int = 1000) -> builtins.list[dict]:
         """Step records number since .. since + limit - 1 (those that exist), as dicts."""
         return [json.loads(s) for s in self.telemetry_json(run_id, since, limit)]
 
-    def telemetry_json(self, run_id: str, since: int = 0, limit: int = 1000) -> list[str]:
+    def telemetry_json(self, run_id: str, since: int = 0, limit: int = 1000) -> builtins.list[str]:
         """The same records, each already encoded as JSON (what the HTTP API sends)."""
         return self._get(run_id).store.read(since, limit)
 
@@ -740,4 +745,5 @@ class RunManager:
             runs = list(self._runs.values())
         for r in runs:
             if r.state in ACTIVE:   # a worker that did not stop in time (a long step): close anyway
-                r.set_state("stopped", "service stopped", before_publish=lambda r=r: self._close_files(r, "stopped"))
+                r.set_state("stopped", "service stopped",
+                            before_publish=functools.partial(self._close_files, r, "stopped"))

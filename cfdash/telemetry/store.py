@@ -76,7 +76,7 @@ class TelemetryStore:
         self.path = path
         self.index_every = index_every
         self.flush_sec = flush_sec
-        self._f = open(path, "wb")  # noqa: SIM115 - lives as long as the run
+        self._f: Any = open(path, "wb")  # noqa: SIM115 - lives as long as the run
         self._ring: deque[str] = deque(maxlen=ring)
         self._index = array("q")
         self._count = 0

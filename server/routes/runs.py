@@ -10,7 +10,7 @@ import asyncio
 import os
 import re
 from collections.abc import AsyncIterator, Iterator
-from typing import Annotated
+from typing import Annotated, Any
 
 from fastapi import APIRouter, Header, HTTPException, Query, Response
 from fastapi.responses import StreamingResponse
@@ -26,7 +26,8 @@ router = APIRouter(tags=["runs"])
 
 MAX_PAGE = 10_000          # records per telemetry page, whatever `limit` asks
 SSE_QUEUE = 4096           # per subscriber; the oldest events are dropped for a slow client
-ERRORS = {404: {"model": ErrorOut}, 409: {"model": ErrorOut}, 422: {"model": ErrorOut}}
+ERRORS: dict[int | str, dict[str, Any]] = {404: {"model": ErrorOut}, 409: {"model": ErrorOut},
+                                           422: {"model": ErrorOut}}
 
 
 @router.post("/runs", status_code=201, response_model=RunPublic,
@@ -99,7 +100,7 @@ def telemetry(run_id: RunIdDep, manager: ManagerDep,
 KEEPALIVE_S = 15.0
 
 
-def _sse(event: str, data: str, id: str | None = None) -> str:
+def _sse(event: str, data: str, id: str | None = None) -> bytes:
     return format_sse_event(data_str=data, event=event, id=id)
 
 
@@ -124,7 +125,7 @@ async def stream(run_id: RunIdDep, manager: ManagerDep,
                                headers={"Cache-Control": "no-cache", "X-Accel-Buffering": "no"})
 
 
-async def _events(manager, run_id: str, since: int | None) -> AsyncIterator[str]:
+async def _events(manager, run_id: str, since: int | None) -> AsyncIterator[bytes]:
     loop = asyncio.get_running_loop()
     q: asyncio.Queue = asyncio.Queue(maxsize=SSE_QUEUE)
 
@@ -161,7 +162,7 @@ async def _events(manager, run_id: str, since: int | None) -> AsyncIterator[str]
             try:
                 event, data = await asyncio.wait_for(q.get(), KEEPALIVE_S)
             except TimeoutError:
-                yield ": ping\n\n"
+                yield b": ping\n\n"
                 continue
             if event == "step":
                 t = data["t"]
