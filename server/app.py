@@ -43,11 +43,11 @@ FALLBACK_PAGE = """<!doctype html><html><head><meta charset="utf-8"><title>cfdas
 def find_static_dir() -> Path | None:
     """static/ next to server/ (a checkout or editable install), else the wheel's copy under
     `<prefix>/share/cfdash/static`; CFDASH_STATIC_DIR overrides both."""
-    cands = []
     if os.environ.get("CFDASH_STATIC_DIR"):
-        cands.append(Path(os.environ["CFDASH_STATIC_DIR"]))
-    cands.append(Path(__file__).resolve().parent.parent / "static")
-    cands += [Path(p) / "share" / "cfdash" / "static" for p in (sys.prefix, sys.base_prefix)]
+        cands = [Path(os.environ["CFDASH_STATIC_DIR"])]
+    else:
+        cands = [Path(__file__).resolve().parent.parent / "static"]
+        cands += [Path(p) / "share" / "cfdash" / "static" for p in (sys.prefix, sys.base_prefix)]
     for c in cands:
         if (c / "index.html").is_file():
             return c

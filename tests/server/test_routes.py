@@ -364,3 +364,49 @@ def test_live_grpc_stream_binds_loopback_and_frees_its_port(tmp_path):
         assert m.get(rid2)["rerun_live_url"] == f"rerun+http://127.0.0.1:{port}/proxy"
     finally:
         m.shutdown()
+
+
+def test_demo_cycle_flips_A_back_and_forth(tmp_path):
+    from server.app import demo_spec
+    spec, (_period, shifts) = demo_spec(Settings(data_dir=str(tmp_path)))
+    assert spec["scenario"] == "abrupt" and spec["controller"] == "cf" and spec["steps"] is None
+    assert spec["rate_hz"] == 20.0
+    m = RunManager(str(tmp_path), record=False)
+    try:
+        rid = m.create({**spec, "rate_hz": None, "steps": 620}, cycle=(100, shifts))[0]
+        wait_for(lambda: m.get(rid)["state"] == "finished", timeout=60)
+        got = [(s["at"], s["to"][0][1]) for s in m.get(rid)["shifts"]]
+        assert got == [(400, 0.08), (500, 0.24), (600, 0.08)]           # A1, A2, A1 after the scenario's own shift
+        assert m.telemetry(rid, 500, 1)[0]["shifts"][0]["at"] == 500
+    finally:
+        m.shutdown()
+
+
+def test_missing_page_and_failing_panel_do_not_stop_the_service(tmp_path, monkeypatch):
+    import sys
+    import types
+
+    from fastapi.testclient import TestClient
+
+    from server.app import create_app
+    monkeypatch.setenv("CFDASH_STATIC_DIR", str(tmp_path / "nowhere"))
+    fake = types.ModuleType("server.panel")
+
+    def boom(*a, **k):
+        raise RuntimeError("viser exploded")
+
+    fake.start_panel = boom
+    monkeypatch.setitem(sys.modules, "server.panel", fake)
+    import server
+    monkeypatch.setattr(server, "panel", fake, raising=False)
+    app = create_app(Settings(data_dir=str(tmp_path / "d"), demo=True, panel_port=free_port_()))
+    with TestClient(app) as c:
+        h = c.get("/health").json()
+        assert h["status"] == "ok" and h["panel_port"] is None and h["workers_alive"] == 1   # demo runs
+        page = c.get("/")
+        assert page.status_code == 200 and "cfdash service" in page.text
+
+
+def free_port_() -> int:
+    from conftest import free_port
+    return free_port()
