@@ -54,6 +54,14 @@ def _scene_clip(page) -> dict:
     return {"x": box["x"] + 20, "y": box["y"] + 140, "width": box["width"] - 40, "height": box["height"] - 220}
 
 
+def _input_with_value(page, value: str):
+    """Viser's text and number inputs carry no label element: find one by its current value."""
+    idx = page.evaluate("(v) => [...document.querySelectorAll('input')].findIndex(e => e.type !== 'hidden' && e.value === v)",
+                        value)
+    assert idx >= 0, f"no input holds {value!r}"
+    return page.locator("input").nth(idx)
+
+
 def _runs(svc: Service) -> list[dict]:
     with svc.api() as c:
         return c.get("/runs").json()
@@ -112,6 +120,27 @@ def test_panel_compare_run_charts_scene_shift_and_controls(service: Service, pag
     assert png_stats(page, png)["colors"] > 30
     page.locator(".uplot").last.scroll_into_view_if_needed()
     shot(page, "panel_charts_lower")
+
+    # A custom shift: bad JSON is refused naming the field; then B -> [[0.05], [0.08]] is applied.
+    mat = _input_with_value(page, "[[0.9, 0.24], [-0.18, 0.91]]")
+    mat.fill("[[0.05], [0.08]")
+    mat.press("Tab")
+    page.get_by_role("button", name="Apply custom shift").click()
+    page.get_by_text("matrix: not valid JSON").first.wait_for(timeout=5000)
+    page.get_by_label("Target", exact=True).click()
+    page.get_by_role("option", name="B", exact=True).click()
+    mat.fill("[[0.05], [0.08]]")
+    mat.press("Tab")
+    page.get_by_role("button", name="Apply custom shift").click()
+    with service.api() as c:
+        shifts = _poll(lambda: (lambda sh: sh if len(sh) == 2 else None)(c.get(f"/runs/{cf['id']}").json()["shifts"]))
+    assert shifts and shifts[1]["target"] == "B" and shifts[1]["to"] == [[0.05], [0.08]], shifts
+
+    # The window slider: N = 100 steps.
+    win = _input_with_value(page, "300")
+    win.fill("100")
+    win.press("Enter")
+    page.wait_for_function(f"{UPLOTS}.every(u => u.chart.data[0].length === 100)", timeout=10000)
 
     # Pause with the panel's button: both runs pause, the charts stop advancing.
     page.get_by_role("button", name="Pause", exact=True).click()
