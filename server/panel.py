@@ -450,11 +450,10 @@ class Panel:
                 self.h_run.value = want  # type: ignore[misc]
         finally:
             self._programmatic = False
-        lines = ["| run | controller | scenario | state | t |", "|---|---|---|---|---|"]
+        lines = ["| run | controller | state | t |", "|---|---|---|---|"]
         for r in runs[-8:]:
-            sc = r.get("scenario")
-            sc = sc if isinstance(sc, str) else (sc or {}).get("name", "custom")
-            lines.append(f"| {r['id']} | {r.get('controller', '')} | {sc} | {r.get('state', '')} | {r.get('t', '')} |")
+            pair = " ⇄" if r.get("paired_with") else ""
+            lines.append(f"| {r['id']} | {r.get('controller', '')}{pair} | {r.get('state', '')} | {r.get('t', '')} |")
         self.h_runs.content = "\n".join(lines) if runs else "No runs yet."
 
     def _select(self, run_id: str | None) -> None:
