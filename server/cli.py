@@ -31,6 +31,28 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--log-level", default="info", choices=["debug", "info", "warning", "error"])
 
 
+def _preflight(settings) -> str | None:
+    """Refuse early, with the option's name, what would otherwise fail inside uvicorn's startup."""
+    import os
+    import socket
+    import tempfile
+
+    try:
+        os.makedirs(settings.data_dir, exist_ok=True)
+        with tempfile.NamedTemporaryFile(dir=settings.data_dir):
+            pass
+    except OSError as e:
+        return f"--data-dir: cannot write to {settings.data_dir!r} ({e.strerror})"
+    fam = socket.AF_INET6 if ":" in settings.host else socket.AF_INET
+    try:
+        with socket.socket(fam, socket.SOCK_STREAM) as s:
+            s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+            s.bind((settings.host, settings.port))
+    except OSError as e:
+        return f"--port: cannot listen on {settings.host}:{settings.port} ({e.strerror})"
+    return None
+
+
 def main(args: argparse.Namespace) -> int:
     import logging
 
@@ -45,6 +67,10 @@ def main(args: argparse.Namespace) -> int:
                                      rerun_grpc_port=args.rerun_grpc_port, rerun_web_port=args.rerun_web_port)
     except ValueError as e:
         print(f"cfdash serve: error: {e}", file=sys.stderr)
+        return 2
+    problem = _preflight(settings)
+    if problem:
+        print(f"cfdash serve: error: {problem}", file=sys.stderr)
         return 2
     import uvicorn
 

@@ -48,6 +48,7 @@ MAX_RATE_HZ = 10_000.0
 MAX_STEPS = 100_000_000
 COMMAND_TIMEOUT_S = 10.0
 MAX_LAG_S = 1.0
+MAX_SUBSCRIBERS = 64   # per run: each costs the worker a callback per step
 
 Callback = Callable[[str, dict], None]
 
@@ -684,6 +685,8 @@ class RunManager:
         Keep the callback cheap; if it raises it is dropped (the run goes on)."""
         run = self._get(run_id)
         with run.sub_lock:
+            if len(run.subscribers) >= MAX_SUBSCRIBERS:
+                raise RunLimitError(f"run {run_id} already has {MAX_SUBSCRIBERS} subscribers (streams); close one")
             self._next_sub += 1
             token = self._next_sub
             run.subscribers[token] = callback
@@ -693,6 +696,9 @@ class RunManager:
                 run.subscribers.pop(token, None)
 
         return unsubscribe
+
+    def subscriber_count(self, run_id: str) -> int:
+        return len(self._get(run_id).subscribers)
 
     def telemetry(self, run_id: str, since: int = 0, limit: int = 1000) -> builtins.list[dict]:
         """Step records number since .. since + limit - 1 (those that exist), as dicts."""

@@ -46,6 +46,10 @@ PRESETS: dict[str, dict[str, Any]] = {
     "obs-drift": {"target": "C", "add": [list(r) for r in DC_OBS], "profile": "exp", "tau": 80},
     "gradual": {"target": "A", "to": [list(r) for r in A2], "profile": "exp", "tau": 120},
 }
+MATRIX_SHAPES = {"A": (2, 2), "B": (2, 1), "C": (2, 2)}
+MATRIX_EXAMPLES = {("A", "to"): [list(r) for r in A2], ("A", "add"): [[0.0, 0.1], [-0.05, 0.0]],
+                   ("B", "to"): [[0.03], [0.06]], ("B", "add"): [[-0.02], [-0.04]],
+                   ("C", "to"): [[1.35, 0.1], [-0.1, 1.25]], ("C", "add"): [list(r) for r in DC_OBS]}
 PRESET_LABELS = {"abrupt": "Abrupt: A -> A2 (step)", "obs-drift": "Obs drift: C += dC (exp, tau 80)",
                  "gradual": "Gradual: A -> A2 (exp, tau 120)"}
 
@@ -293,9 +297,21 @@ class Panel:
             btn.on_click(functools.partial(self._on_preset, key))
         self.h_apply.on_click(lambda _ev: self._custom())
         self.h_start.on_click(lambda _ev: self._start())
+        self.h_tgt.on_update(lambda _ev: self._matrix_example())
+        self.h_kind.on_update(lambda _ev: self._matrix_example())
         self.h_window.on_update(lambda _ev: self._mark_dirty())
         self.h_ell.on_update(lambda _ev: self._mark_dirty())
         self.h_trail.on_update(lambda _ev: self._mark_dirty())
+
+    def _matrix_example(self) -> None:
+        """Put an example of the right shape in the matrix field unless it already has that shape."""
+        tgt, kind = self.h_tgt.value, self.h_kind.value
+        try:
+            shape = np.array(json.loads(self.h_mat.value), dtype=float).shape
+        except (ValueError, TypeError):
+            shape = ()
+        if shape != MATRIX_SHAPES[tgt]:
+            self.h_mat.value = json.dumps(MATRIX_EXAMPLES[(tgt, kind)])  # type: ignore[misc]
 
     def _on_command(self, name: str, _ev: Any) -> None:
         self._command(name, None)

@@ -19,7 +19,7 @@ from fastapi.sse import EventSourceResponse, format_sse_event
 from cfdash.telemetry.store import encode
 
 from ..deps import AuthDep, ManagerDep, RunIdDep
-from ..manager import FINAL
+from ..manager import FINAL, MAX_SUBSCRIBERS, RunLimitError
 from ..schemas import CommandDone, ErrorOut, RunCreate, RunPublic, ShiftAccepted, ShiftCreate
 
 router = APIRouter(tags=["runs"])
@@ -121,6 +121,8 @@ async def stream(run_id: RunIdDep, manager: ManagerDep,
     """
     if since is None and last_event_id is not None and re.fullmatch(r"[0-9]{1,18}", last_event_id.strip()):
         since = int(last_event_id.strip()) + 1
+    if manager.subscriber_count(run_id) >= MAX_SUBSCRIBERS:   # refuse before the 200 goes out
+        raise RunLimitError(f"run {run_id} already has {MAX_SUBSCRIBERS} open streams; close one")
     return EventSourceResponse(_events(manager, run_id, since),
                                headers={"Cache-Control": "no-cache", "X-Accel-Buffering": "no"})
 
@@ -141,6 +143,9 @@ async def _events(manager, run_id: str, since: int | None) -> AsyncIterator[byte
         unsubscribe = manager.subscribe(run_id, on_event)
     except KeyError:   # the run was dropped from the history between the check and now
         yield _sse("state", encode({"id": run_id, "state": "unknown"}))
+        return
+    except RunLimitError as e:   # raced past the check above
+        yield _sse("error", encode({"id": run_id, "error": str(e)}))
         return
     try:
         info = manager.get(run_id)

@@ -223,6 +223,18 @@ def test_cli_refuses_public_bind_without_token(tmp_path):
     p = subprocess.run([sys.executable, "-m", "cfdash.cli", "serve", "--host", "0.0.0.0", "--port", "0",
                         "--data-dir", str(tmp_path)], capture_output=True, text=True, timeout=60, env=env)
     assert p.returncode == 2 and "CFDASH_TOKEN" in p.stderr
+    import socket
+    with socket.socket() as busy:
+        busy.bind(("127.0.0.1", 0))
+        busy.listen()
+        port = busy.getsockname()[1]
+        p = subprocess.run([sys.executable, "-m", "cfdash.cli", "serve", "--port", str(port), "--data-dir",
+                            str(tmp_path)], capture_output=True, text=True, timeout=60, env=env)
+    assert p.returncode == 2 and p.stderr.startswith("cfdash serve: error: --port:")
+    (tmp_path / "file").write_text("")
+    p = subprocess.run([sys.executable, "-m", "cfdash.cli", "serve", "--data-dir", str(tmp_path / "file" / "d")],
+                       capture_output=True, text=True, timeout=60, env=env)
+    assert p.returncode == 2 and p.stderr.startswith("cfdash serve: error: --data-dir:")
 
 
 def test_sse_stream_sends_state_steps_shift_and_ends_with_final_state(client):
