@@ -282,3 +282,33 @@ def test_sensitivity_mode_tracks_the_filter_derivative_better_than_a_fixed_belie
     err_s = np.linalg.norm(j_sens - fd) / np.linalg.norm(fd)
     err_f = np.linalg.norm(j_fixed - fd) / np.linalg.norm(fd)
     assert err_s < 0.1 and err_s < 0.5 * err_f
+
+
+@pytest.mark.parametrize("adapt", ["skip", "head"])
+def test_sensitivities_match_finite_differences(adapt):
+    m = deep.model_from_checkpoint(deep.ASSET, adapt=adapt)
+    b, u = _belief(), 0.6
+    zp, dzp, dod, A, C = m.sensitivities(b, u)
+    th = m.get_params()
+    h = 1e-6
+    for k in range(0, len(th), max(1, len(th) // 12)):
+        e = np.zeros(len(th))
+        e[k] = h
+        m.set_params(th + e)
+        Ap, Bp, cp = m.transition(b.mean, u, 0)
+        fp = Ap @ b.mean + Bp[:, 0] * u + cp
+        Cp, dp = m.observation(zp, 0)
+        op = Cp @ zp + dp
+        m.set_params(th - e)
+        Am, Bm, cm = m.transition(b.mean, u, 0)
+        fm = Am @ b.mean + Bm[:, 0] * u + cm
+        Cm, dm = m.observation(zp, 0)
+        om = Cm @ zp + dm
+        np.testing.assert_allclose(dzp[:, k], (fp - fm) / (2 * h), atol=1e-7)
+        np.testing.assert_allclose(dod[:, k], (op - om) / (2 * h), atol=1e-7)
+    m.set_params(th)
+    A0, _, _ = m.transition(b.mean, u, 0)
+    np.testing.assert_allclose(A, A0)
+    Sa, Sb, Sc = m.structural_matrices()
+    assert Sa.shape == (2, 2) and Sb.shape == (2, 1) and Sc.shape == (2, 2)
+    assert np.all(np.abs(np.linalg.eigvals(Sa)) < 1.1)

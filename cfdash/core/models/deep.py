@@ -26,6 +26,11 @@ ReLU MLP is piecewise linear, so its Jacobian is W3 diag(mask2) W2 diag(mask1) W
 horizon. The encoder is the amortised inference network of the ELBO; online the belief comes from
 the EKF on the same transition and observation model (it gives the covariance the tightening needs).
 
+Sensitivity (`sensitivity=True`, the default of `pretrained_deep`): the belief mean depends on theta
+through the filter, so the Jacobian handed to the Adapter is the total derivative of the predicted
+observation, carrying S_t = d mu_t / d theta from step to step: d zp = d f|mu + A S_t,
+S_{t+1} = d zp - K d o (recursive prediction error; dK/dtheta and dP/dtheta are neglected).
+
 theta (the online-adapted subset, `adapt`):
     'skip' (default)  the linear skips of transition and observation: K_f = [A | B] (nz^2 + nz) and
                       K_o = C (ny nz); 10 numbers for nz = 2, blocks 'A', 'B', 'C'.
@@ -404,6 +409,24 @@ class DeepModel(LatentModel):
                 dC[i, :, off + i * H:off + (i + 1) * H] = Mo.T
         return dzp, dA, dod, dC
 
+    def sensitivities(self, belief: Belief, u: float):
+        """For a recursive-prediction-error adapter: (zp, d zp / d theta at fixed belief (nz, p),
+        d h / d theta at fixed zp (ny, p), A = df/dz at mu, C = dh/dz at zp)."""
+        mu = belief.mean
+        rf = self.f.point(self._za(mu, u))
+        zp = rf.mean
+        ro = self.o.point(zp)
+        dzp, _, dod, _ = self._dtheta(mu, u, zp, rf, ro)
+        return zp, dzp, dod, rf.Jm[:, :self.nz], ro.Jm
+
+    def structural_matrices(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(A, B, C): the transition and observation linearised at the latent point that decodes to
+        the physical origin, u = 0 (the centre of the nominal regime)."""
+        z0 = self.initial_belief().mean
+        A, B, _ = self.transition(z0, 0.0, 0)
+        C, _ = self.observation(z0, 0)
+        return A.copy(), B.copy(), C.copy()
+
     def pred_loglik_grad(self, belief: Belief, u: float, y: np.ndarray, t: int) -> GradInfo:
         """Exact gradient of the EKF one-step predictive log N(y; h(zp), C Pp C^T + R(zp)), where
         zp = f(mu, u), Pp = A P A^T + Q(mu, u), A = df/dz(mu), C = dh/dz(zp), in theta.
@@ -516,13 +539,27 @@ def _load_for(key: tuple[float, ...], scenario_json: str) -> tuple[dict[str, np.
     return params, meta
 
 
-def pretrained_deep(scenario: Scenario, adapt: str = "skip", sensitivity: bool = False) -> DeepModel:
+def _core_has_rpem() -> bool:
+    from ..adaptation import AdaptConfig
+
+    return "recursive" in getattr(AdaptConfig, "__dataclass_fields__", {})
+
+
+def pretrained_deep(scenario: Scenario, adapt: str = "skip", sensitivity: bool | None = None) -> DeepModel:
     """The deep SSSM for a scenario's base plant: the shipped checkpoint for the default plant,
     otherwise trained on first use and cached under $CFDASH_CACHE or ~/.cache/cfdash. A fresh model
-    (own parameters) on each call, because adaptation mutates it."""
+    (own parameters) on each call, because adaptation mutates it.
+
+    sensitivity (default: on unless the shared Adapter already carries d mu / d theta itself through
+    `sensitivities`, AdaptConfig.recursive): the adaptation Jacobian includes d mu / d theta carried
+    through the filter (recursive prediction error). benchmarks/deep_variants.py, cf, seeds
+    0-9, post RMSE x1: abrupt 0.0363 -> 0.0292, gradual 0.0320 -> 0.0340, obs-drift 0.1957 -> 0.1852;
+    with the belief held fixed, a dynamics shift leaks into spurious C moves (seed 1 of abrupt)."""
     d = scenario.to_dict()
     d["shifts"] = []  # the model never sees data from after a shift
     params, meta = _load_for(tuple(plant_key(scenario)), json.dumps(d))
+    if sensitivity is None:
+        sensitivity = not _core_has_rpem()
     return DeepModel(params, meta, adapt=adapt, sensitivity=sensitivity)
 
 
