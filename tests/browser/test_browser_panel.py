@@ -129,6 +129,7 @@ def test_panel_compare_run_charts_scene_shift_and_controls(service: Service, pag
     page.get_by_text("matrix: not valid JSON").first.wait_for(timeout=5000)
     page.get_by_label("Target", exact=True).click()
     page.get_by_role("option", name="B", exact=True).click()
+    assert _poll(lambda: mat.input_value() == "[[0.03], [0.06]]", timeout=5.0), "B example not filled in"
     mat.fill("[[0.05], [0.08]]")
     mat.press("Tab")
     page.get_by_role("button", name="Apply custom shift").click()
