@@ -10,7 +10,7 @@ import time
 from pathlib import Path
 
 import httpx
-from conftest import A2, start_server, stop_server, wait_for
+from srv_helpers import A2, start_server, stop_server, wait_for
 from srv_rrd_read import entity_steps, scalars_by_step
 
 

@@ -6,7 +6,7 @@ import json
 import threading
 
 import pytest
-from conftest import A2, wait_for
+from srv_helpers import A2, wait_for
 
 from server.manager import RunManager
 from server.settings import Settings
@@ -363,7 +363,7 @@ def test_many_concurrent_requests_do_not_disturb_a_run(client):
 def test_live_grpc_stream_binds_loopback_and_frees_its_port(tmp_path):
     import socket
 
-    from conftest import free_port
+    from srv_helpers import free_port
     port = free_port()
     m = RunManager(str(tmp_path), max_runs=1, rerun_grpc_port=port)
     try:
@@ -420,5 +420,5 @@ def test_missing_page_and_failing_panel_do_not_stop_the_service(tmp_path, monkey
 
 
 def free_port_() -> int:
-    from conftest import free_port
+    from srv_helpers import free_port
     return free_port()

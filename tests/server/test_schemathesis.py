@@ -12,7 +12,7 @@ import sys
 from pathlib import Path
 
 import pytest
-from conftest import start_server, stop_server, wait_for
+from srv_helpers import start_server, stop_server, wait_for
 
 
 def _schemathesis() -> str | None:

@@ -1,0 +1,73 @@
+"""Helpers for the service tests: free ports, polling, a real `cfdash serve` in a subprocess."""
+
+from __future__ import annotations
+
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import httpx
+
+A2 = [[0.90, 0.24], [-0.18, 0.91]]
+
+
+def free_port() -> int:
+    s = socket.socket()
+    s.bind(("127.0.0.1", 0))
+    p = s.getsockname()[1]
+    s.close()
+    return p
+
+
+def wait_for(pred, timeout: float = 20.0, every: float = 0.02):
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        v = pred()
+        if v:
+            return v
+        time.sleep(every)
+    raise AssertionError(f"condition not met within {timeout} s")
+
+
+class LiveServer:
+    def __init__(self, proc: subprocess.Popen, base: str, data_dir: Path, log: Path):
+        self.proc, self.base, self.data_dir, self.log = proc, base, data_dir, log
+
+    def client(self, **kw) -> httpx.Client:
+        return httpx.Client(base_url=self.base, timeout=kw.pop("timeout", 30), **kw)
+
+
+def start_server(data_dir: Path, *extra: str, env: dict | None = None) -> LiveServer:
+    port = free_port()
+    log = data_dir.parent / f"serve-{port}.log"
+    cmd = [sys.executable, "-m", "cfdash.cli", "serve", "--host", "127.0.0.1", "--port", str(port),
+           "--no-panel", "--data-dir", str(data_dir), *extra]
+    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=open(log, "w"),
+                            env={**os.environ, **(env or {})}, start_new_session=True)
+    base = f"http://127.0.0.1:{port}"
+
+    def up():
+        if proc.poll() is not None:
+            raise AssertionError(f"server exited {proc.returncode}: {log.read_text()[-2000:]}")
+        try:
+            return httpx.get(base + "/health", timeout=1).status_code == 200
+        except httpx.HTTPError:
+            return False
+
+    wait_for(up, timeout=60, every=0.2)
+    return LiveServer(proc, base, data_dir, log)
+
+
+def stop_server(s: LiveServer, sig: int = signal.SIGTERM) -> int:
+    if s.proc.poll() is None:
+        os.killpg(s.proc.pid, sig)
+        try:
+            s.proc.wait(20)
+        except subprocess.TimeoutExpired:
+            os.killpg(s.proc.pid, signal.SIGKILL)
+            s.proc.wait(5)
+    return s.proc.returncode
