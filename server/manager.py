@@ -454,7 +454,11 @@ class _Worker(threading.Thread):
                 r.metrics(fresh_s=0.0)
             except Exception:  # noqa: BLE001
                 log.exception("run %s: metrics failed", r.id)
-            r.set_state(final, error, before_publish=functools.partial(self.manager._close_files, r, final))
+            try:
+                r.set_state(final, error, before_publish=functools.partial(self.manager._close_files, r, final))
+            except Exception:  # noqa: BLE001 - e.g. a full disk while closing: still end the run
+                log.exception("run %s: closing failed", r.id)
+                r.state = final
             with r.lock:
                 r.loop = None   # a finished run keeps its summary and files, not its controller
         # anyone still waiting for an answer gets a refusal
@@ -664,6 +668,11 @@ class RunManager:
         if w is None or not w.is_alive() or run.state in FINAL:
             raise ConflictError(f"run is {run.state}; it takes no more commands")
         c = _Command(cmd, payload)
+        if threading.current_thread() is w:   # from a subscriber callback: between steps already
+            w._apply(c)
+            if c.error is not None:
+                raise c.error
+            return c.result
         w.q.put(c)
         deadline = time.monotonic() + COMMAND_TIMEOUT_S
         while not c.done.wait(0.05):

@@ -27,9 +27,13 @@ from typing import Any
 
 import numpy as np
 
-# Colours: cf run in saturated hues, the paired baseline in orange; bounds in red.
+# Colours: the watched run in saturated hues; the paired baseline as a wide translucent orange band
+# drawn under it (visible even where both runs coincide); bounds in red.
 BLUE, GREEN, GREY, RED, ORANGE, PURPLE, TEAL = ("#1f77b4", "#2ca02c", "#7f7f7f", "#d62728", "#ff7f0e",
                                                  "#9467bd", "#17becf")
+
+
+BASE = "rgba(255, 127, 14, 0.45)"
 
 
 @dataclass(frozen=True)
@@ -68,35 +72,35 @@ def _b(key: str, i: int | None = None) -> Callable[[dict], float]:
 
 CHARTS: tuple[Chart, ...] = (
     Chart("x1", "x1 vs reference", (
-        Line("x1 baseline", _i("x", 0), ORANGE, 1.5, baseline=True),
+        Line("x1 baseline", _i("x", 0), BASE, 4.0, baseline=True),
         Line("r", lambda r: r["r"], GREY, 1.5, (6, 4)),
         Line("x1", _i("x", 0), BLUE, 2.0),
         Line("x_hat1", _i("x_hat", 0), GREEN, 1.5, (3, 3)),
     ), y_label="x1"),
     Chart("x2", "x2 (regulated to 0)", (
-        Line("x2 baseline", _i("x", 1), ORANGE, 1.5, baseline=True),
+        Line("x2 baseline", _i("x", 1), BASE, 4.0, baseline=True),
         Line("x2", _i("x", 1), BLUE, 2.0),
         Line("x_hat2", _i("x_hat", 1), GREEN, 1.5, (3, 3)),
     ), y_label="x2"),
     Chart("u", "input u and its bounds", (
-        Line("u baseline", lambda r: r["u"], ORANGE, 1.5, baseline=True),
+        Line("u baseline", lambda r: r["u"], BASE, 4.0, baseline=True),
         Line("u", lambda r: r["u"], BLUE, 2.0),
         Line("+u_max", _b("u_max"), RED, 1.0, (6, 4)),
         Line("-u_max", lambda r: -r["bounds"]["u_max"], RED, 1.0, (6, 4)),
     ), y_label="u"),
     Chart("surprise", "surprise: raw, normalised; alpha (right)", (
-        Line("S norm baseline", lambda r: r["surprise_norm"], ORANGE, 1.5, baseline=True),
+        Line("S norm baseline", lambda r: r["surprise_norm"], BASE, 4.0, baseline=True),
         Line("S raw", lambda r: r["surprise"], PURPLE, 1.0),
         Line("S norm", lambda r: r["surprise_norm"], RED, 2.0),
         Line("alpha", lambda r: r["alpha"], GREEN, 1.5, scale="alpha"),
     ), right_scale="alpha", right_label="alpha", y_label="S"),
     Chart("cfi", "CFI = ||dtheta|| / epsilon (limit 1.0)", (
-        Line("CFI baseline", lambda r: r["cfi"], ORANGE, 1.5, baseline=True),
+        Line("CFI baseline", lambda r: r["cfi"], BASE, 4.0, baseline=True),
         Line("CFI", lambda r: r["cfi"], BLUE, 2.0),
         Line("1.0", lambda r: 1.0, RED, 1.0, (6, 4)),
     ), y_label="CFI", extra_scales={"y": {"range": (0.0, 1.2)}}),
     Chart("tighten", "tightening beta (left) vs bounds (right)", (
-        Line("beta1 baseline", _i("beta", 0), ORANGE, 1.5, baseline=True),
+        Line("beta1 baseline", _i("beta", 0), BASE, 4.0, baseline=True),
         Line("beta1", _i("beta", 0), BLUE, 2.0),
         Line("beta2", _i("beta", 1), TEAL, 2.0),
         Line("x_max1", _b("x_max", 0), RED, 1.0, (6, 4), scale="bound"),

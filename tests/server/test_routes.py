@@ -422,3 +422,24 @@ def test_missing_page_and_failing_panel_do_not_stop_the_service(tmp_path, monkey
 def free_port_() -> int:
     from srv_helpers import free_port
     return free_port()
+
+
+def test_a_subscriber_may_command_its_own_run(tmp_path):
+    m = RunManager(str(tmp_path), record=False)
+    try:
+        rid = m.create({"scenario": "abrupt", "steps": None, "rate_hz": None})[0]
+        answers: list[dict] = []
+        seen: list[int] = []
+
+        def on(ev, d):
+            if ev == "step" and d["t"] >= 40 and not seen:
+                seen.append(d["t"])
+                answers.append(m.command(rid, "shift", {"target": "A", "to": A2}))
+                answers.append(m.command(rid, "stop"))
+
+        m.subscribe(rid, on)
+        wait_for(lambda: m.get(rid)["state"] == "stopped", timeout=30)
+        assert answers == [{"applies_at": seen[0] + 1}, {"state": "stopped"}]
+        assert m.get(rid)["t"] == seen[0] + 1
+    finally:
+        m.shutdown()
