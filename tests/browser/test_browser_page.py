@@ -60,9 +60,12 @@ def test_control_page_start_watch_shift_pause(service: Service, page) -> None:
     page.select_option("#f-controller", "cf")
     page.fill("#f-steps", "")
     page.fill("#f-rate", "40")
+    page.select_option("#f-compare", "nominal")
     page.click("#start-btn")
     _wait(page, service, "document.getElementById('start-msg').textContent.startsWith('started ')")
-    run_id = page.locator("#start-msg").inner_text().split()[-1]
+    words = page.locator("#start-msg").inner_text().split()   # started <id> with baseline <id>
+    run_id, base_id = words[1], words[-1]
+    assert words[2:4] == ["with", "baseline"], words
     page.wait_for_selector(f"#runs tr[data-id='{run_id}']", timeout=5000)
     assert page.locator(f"#runs tr[data-id='{run_id}']").count() == 1
 
@@ -70,6 +73,8 @@ def test_control_page_start_watch_shift_pause(service: Service, page) -> None:
     _wait(page, service, "Number(document.getElementById('live-t').textContent) > 5", 15000)
     t1 = _int_text(page, "#live-t")
     assert page.locator("#live-conn").inner_text() == "open"
+    assert base_id in page.locator("#live-base").inner_text() and "nominal" in page.locator("#live-base").inner_text()
+    assert "⇄" in page.locator(f"#runs tr[data-id='{run_id}']").inner_text()
     sig1 = _canvas_signature(page)
     time.sleep(0.8)
     t2 = _int_text(page, "#live-t")
@@ -100,6 +105,7 @@ def test_control_page_start_watch_shift_pause(service: Service, page) -> None:
     # Pause from the run list; the API says paused and t stops.
     page.locator(f"#runs tr[data-id='{run_id}'] button[data-action='pause']").click()
     assert _wait_state(service, run_id, "paused")["state"] == "paused"
+    assert _wait_state(service, base_id, "paused")["state"] == "paused", "the lockstep baseline pauses too"
     _wait(page, service, "document.getElementById('live-state').textContent === 'paused'")
     time.sleep(0.3)
     tp = _int_text(page, "#live-t")
@@ -116,5 +122,6 @@ def test_control_page_start_watch_shift_pause(service: Service, page) -> None:
 
     page.locator(f"#runs tr[data-id='{run_id}'] button[data-action='stop']").click()
     assert _wait_state(service, run_id, "stopped")["state"] == "stopped"
+    assert _wait_state(service, base_id, "stopped")["state"] == "stopped"
     _wait(page, service, "document.getElementById('events').textContent.includes('state: stopped')")
     assert page.js_errors == []
