@@ -112,7 +112,8 @@ async def stream(run_id: RunIdDep, manager: ManagerDep,
                  last_event_id: Annotated[str | None, Header(max_length=30)] = None,
                  ) -> EventSourceResponse:
     """Server-Sent Events: `state` (first, and on every change), `step` (one record per step, id = t)
-    and `shift`. Ends after the run's final state. `since` (or a `Last-Event-ID` on reconnection)
+    and `shift` (those injected before the client connected come first, with `"replayed": true`).
+    Ends after the run's final state. `since` (or a `Last-Event-ID` on reconnection)
     replays the stored records from that step before the live ones.
 
     The events are produced by our own generator inside FastAPI's `EventSourceResponse` (not a
@@ -150,6 +151,9 @@ async def _events(manager, run_id: str, since: int | None) -> AsyncIterator[byte
     try:
         info = manager.get(run_id)
         yield _sse("state", encode({"id": run_id, "state": info["state"], "t": info["t"], "error": info["error"]}))
+        for ev in info["shifts"]:   # shifts injected before this client came, marked as such
+            yield _sse("shift", encode({**ev, "replayed": True}))
+        seen_shifts = len(info["shifts"])
         last_t = -1
         if since is not None:
             pos = since
@@ -175,6 +179,8 @@ async def _events(manager, run_id: str, since: int | None) -> AsyncIterator[byte
                     continue
                 last_t = t
                 yield _sse("step", getattr(data, "json", None) or encode(data), str(t))
+            elif event == "shift" and seen_shifts > 0 and data in info["shifts"]:
+                seen_shifts -= 1     # already sent above (it arrived between subscribe and get)
             else:
                 yield _sse(event, encode(data))
                 if event == "state" and data.get("state") in FINAL:

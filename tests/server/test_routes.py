@@ -254,6 +254,7 @@ def test_sse_stream_sends_state_steps_shift_and_ends_with_final_state(client):
                     client.post(f"/runs/{rid}/stop")
     kinds = [e for e, _ in events]
     assert kinds[0] == "state" and events[0][1]["state"] == "running"
+    assert [d.get("replayed") for e, d in events if e == "shift"] == [None]      # live, once
     assert "shift" in kinds and kinds[-1] == "state" and events[-1][1]["state"] == "stopped"
     ts = [d["t"] for e, d in events if e == "step"]
     assert ts == list(range(ts[0], ts[0] + len(ts)))                      # consecutive, none lost
@@ -262,12 +263,15 @@ def test_sse_stream_sends_state_steps_shift_and_ends_with_final_state(client):
 
 
 def test_sse_replay_with_since_for_a_finished_run(client):
-    rid = _start(client, steps=40, rate_hz=None)
+    rid = _start(client, steps=400, rate_hz=None)
+    assert client.post(f"/runs/{rid}/shifts", json={**SHIFT, "at": 390}).json() == {"applies_at": 390}
     wait_for(lambda: _state(client, rid) == "finished")
     with client.stream("GET", f"/runs/{rid}/stream", params={"since": 10}) as s:
         body = s.read().decode()
     ts = [json.loads(line[5:])["t"] for line in body.splitlines() if line.startswith("data:") and '"x"' in line]
-    assert ts == list(range(10, 40))
+    assert ts == list(range(10, 400))
+    shifts = [json.loads(line[5:]) for line in body.splitlines() if line.startswith("data:") and '"replayed"' in line]
+    assert [(s["at"], s["replayed"]) for s in shifts] == [(390, True)]
 
 
 def test_failed_run_is_marked_with_its_error_and_closes_its_recording(tmp_path):
