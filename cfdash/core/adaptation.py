@@ -25,7 +25,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .models.base import Belief, LatentModel, gauss_logpdf, inv_sym, predict, update
+from .models.base import LOG2PI, Belief, LatentModel, inv_sym, predict
 
 
 @dataclass(frozen=True)
@@ -34,13 +34,14 @@ class AdaptConfig:
     eta_min: float = 0.01
     decay_steps: float = 40.0
     policy: str = "boost"
-    epsilon: float = 0.01
+    epsilon: float = 0.03
     rate_limit: bool = True
     surprise_smoothing: float = 0.1
     event_threshold: float = 1.0
     info_smoothing: float = 0.05
-    prior: dict = field(default_factory=lambda: {"A": 1.0, "B": 100.0, "C": 5.0})
+    prior: dict = field(default_factory=lambda: {"A": 1.0, "B": 100.0, "C": 0.3})
     scoring: bool = True   # Fisher scoring: the mean part J^T S^-1 e of the gradient (see module doc)
+    recursive: bool = True  # total derivative through the belief (dmu/dtheta carried by the filter)
 
     def __post_init__(self) -> None:
         if not 0.0 < self.eta_min <= self.eta_max <= 0.15 + 1e-12:
@@ -107,6 +108,7 @@ class Adapter:
         self._p = p
         self._eye = 1e-9 * np.eye(p)
         self._idx_cache: dict[tuple, np.ndarray] = {}
+        self.psi: np.ndarray | None = None
 
     def eta(self, t: int) -> float:
         c = self.cfg
@@ -132,8 +134,19 @@ class Adapter:
             gi = model.pred_loglik_grad(belief, u, y, t)
         theta = model.get_params()
         Sinv = inv_sym(gi.o_cov)
-        JtS = gi.jac.T @ Sinv
-        info = JtS @ gi.jac
+        J = gi.jac
+        sens = None
+        if c.recursive and c.scoring and hasattr(model, "sensitivities"):
+            # Recursive prediction error: the belief mu_t itself depends on theta; carry
+            # psi_t = dmu_t/dtheta through the filter (Kalman gain held fixed, as in RPEM).
+            zp, dzp, dCz, A, C = model.sensitivities(belief, u)
+            if self.psi is None:
+                self.psi = np.zeros((len(zp), self._p))
+            dzp = dzp + A @ self.psi
+            J = dCz + C @ dzp
+            sens = (dzp, dCz)
+        JtS = J.T @ Sinv
+        info = JtS @ J
         self.F = info if self.F is None else (1 - c.info_smoothing) * self.F + c.info_smoothing * info
         score = JtS @ gi.innov if c.scoring else gi.grad
         if active is None:
@@ -158,103 +171,156 @@ class Adapter:
             n = c.epsilon
             limited = True
         model.set_params(theta + step)
+        if sens is not None:
+            pred = predict(model, belief, u, t)
+            K = (inv_sym(pred.o_cov) @ (pred.C @ pred.z_cov)).T
+            self.psi = (np.eye(len(K)) - K @ pred.C) @ sens[0] - K @ sens[1]
         return AdaptStep(alpha=alpha, eta=eta, cfi=n / c.epsilon, drift=n,
                          grad_norm=float(np.linalg.norm(gi.grad)), delta_norm=dn, limited=limited)
 
 
 @dataclass(frozen=True)
 class HypothesisConfig:
-    """Competing structural explanations of a change, scored by predictive likelihood."""
+    """Competing structural explanations of a surprise, compared by windowed likelihood (BIC)."""
 
     hypotheses: tuple[tuple[str, tuple[str, ...]], ...] = (("A", ("A",)), ("C", ("C",)))
-    shadow_rate: float = 0.05     # constant gain of the shadow estimators (memory ~ 1/rate steps)
-    score_smoothing: float = 0.02  # EWMA of the log-likelihood per step (memory ~ 50 steps)
-    margin: float = 0.1           # nats/step a hypothesis must gain over the current winner
-    separation: float = 0.4       # ... and over every rival hypothesis (else: ambiguous, keep the winner)
-    window: int = 200             # the winner may change only this many steps after a surprise event
-
-
-class _Shadow:
-    def __init__(self, model: LatentModel, active: tuple[str, ...] | None, rate: float, belief: Belief):
-        self.model = model
-        self.active = active
-        cfg = AdaptConfig(eta_min=rate, eta_max=rate, rate_limit=False)
-        self.adapter = Adapter(model, cfg) if active else None
-        self.belief = belief
-        self.score = 0.0
-        self.monitor = SurpriseMonitor()
+    margin: float = 3.0           # nats a hypothesis must gain over the current winner ...
+    separation: float = 3.0       # ... and over every rival hypothesis (else: ambiguous, keep the winner)
+    window: int = 200             # the bank stays open this many steps after the last surprise event
+    min_steps: int = 30           # samples before the first decision ...
+    early_steps: int = 10         # ... unless the evidence is overwhelming (4 x margin) after this many
+    max_samples: int = 300        # the fit uses at most the latest this many samples
+    every: int = 5                # refit every this many steps
+    gn_iters: int = 3             # Gauss-Newton iterations per refit of the sensor hypothesis
 
 
 class HypothesisBank:
-    """Competing explanations of a surprise, spawned at a surprise event and scored for `window` steps.
+    """Which part of the model should reorganise? Decided by data, in output coordinates.
 
-    At an event each hypothesis gets a shadow copy of the current model and belief: "none" keeps the
-    model as it is, "A" adapts only the dynamics, "C" only the sensor map. Each shadow runs its own
-    filter and fast adaptation; its score is the EWMA of log p(o[t+1] | z_t, u_t). The winner (start:
-    the current one) changes to a hypothesis whose score beats it by `margin` and every rival
-    hypothesis by `separation`; when two explanations fit about equally well the bank keeps the
-    current one rather than reorganise on a guess. The bank closes `window` steps after the last
-    event, so a quiet regime costs nothing and noise never restructures the model. A dynamics shift
-    changes the eigenvalues of the output-space dynamics, which no sensor change (a similarity
-    transform) can reproduce, and a sensor change moves the input gain C B, which A alone cannot:
-    so the likelihoods separate the two, while the one-step gradient alone cannot.
+    At a surprise event the bank opens and keeps the samples (y[t], u[t], y[t+1]) that follow. With
+    (A0, B0, C0) the model at the event, each hypothesis is fitted to them by least squares in output
+    space, where the prediction is y[t+1] ~= F y[t] + G u[t]:
+
+        none   F = C0 A0 C0^-1,  G = C0 B0                 (0 parameters)
+        "A"    F free,           G = C0 B0                 (dynamics changed: 4 parameters)
+        "C"    F = C A0 C^-1,    G = C B0,  C free         (sensor changed: 4 parameters)
+
+    and scored by its Gaussian log-likelihood with the fitted residual covariance, minus the BIC
+    penalty k/2 log n. A dynamics shift moves the eigenvalues of F, which no sensor change (a
+    similarity transform) can reproduce; a sensor change moves the input gain G = C B0, which A alone
+    cannot: so the fits separate the two where the one-step gradient cannot. The winner changes to
+    a hypothesis that beats it by `margin` nats and every rival by `separation`; the bank closes
+    `window` steps after the last event, so a quiet regime costs nothing and noise never
+    restructures the model. The fits only choose which blocks adapt; the adaptation itself is the
+    rate-limited gradient step of `Adapter`.
     """
 
     def __init__(self, cfg: HypothesisConfig):
         self.cfg = cfg
         self.blocks = dict(cfg.hypotheses)
-        self.shadows: dict[str, _Shadow] = {}
         self.winner = "none"
         self.open = False
-        self.n = 0
         self.opened_at: list[int] = []
         self.anchor: np.ndarray | None = None
+        self._scores: dict[str, float] = {}
+        self._buf: list[tuple[np.ndarray, float, np.ndarray]] = []
+        self._last_y: np.ndarray | None = None
+        self._c_est: np.ndarray | None = None
+        self._k = 0
 
     def active(self) -> tuple[str, ...]:
         return self.blocks.get(self.winner, ())
 
     def target(self) -> np.ndarray | None:
-        """Where the blocks outside the winner go: back to the model at the event, while the bank is
-        open and "none" (no reorganisation) explains the data best; otherwise they hold."""
-        return self.anchor if (self.open and self.winner == "none") else None
+        """Where the blocks outside the winner go: back to the model at the event while the bank is
+        open (so an early wrong guess is undone); once it closes they hold."""
+        return self.anchor if self.open else None
 
-    def start(self, model: LatentModel, belief: Belief, t: int) -> None:
-        r = self.cfg.shadow_rate
-        self.shadows = {"none": _Shadow(model.clone(), None, r, belief)}
-        for name, blocks in self.cfg.hypotheses:
-            self.shadows[name] = _Shadow(model.clone(), blocks, r, belief)
-        self.open = True
-        self.n = 0
-        self.opened_at.append(t)
+    def start(self, model: LatentModel, y_prev: np.ndarray | None, t: int) -> None:
+        A, B, C = model.structural_matrices()  # type: ignore[attr-defined]
+        self._A0, self._B0, self._C0 = A.copy(), B[:, 0].copy(), C.copy()
         self.anchor = model.get_params().copy()
+        self._buf = []
+        self._last_y = None if y_prev is None else y_prev.copy()
+        self._c_est = self._C0.copy()
+        self._scores = {}
+        self._k = 0
+        self.open = True
+        self.opened_at.append(t)
 
     def observe(self, y: np.ndarray, u_prev: float, t: int, t_event: int) -> str:
         if not self.open:
             return self.winner
         if t - t_event > self.cfg.window:
             self.open = False
-            self.shadows = {}
+            self._buf = []
             return self.winner
-        b_ = self.cfg.score_smoothing
-        for sh in self.shadows.values():
-            m = sh.model
-            pred = predict(m, sh.belief, u_prev, t - 1)
-            lp, _, maha = gauss_logpdf(y - pred.o_mean, pred.o_cov)
-            sh.score = lp if self.n == 0 else (1 - b_) * sh.score + b_ * lp
-            st = sh.monitor.observe(lp, maha, len(y))
-            if sh.adapter is not None:
-                sh.adapter.step(m, sh.belief, u_prev, y, t - 1, st, sh.active)
-                pred = predict(m, sh.belief, u_prev, t - 1)
-            sh.belief = update(m, pred, y)
-        self.n += 1
-        sc = {k: v.score for k, v in self.shadows.items()}
-        best = max(sc, key=lambda k: sc[k])
-        current = self.winner if self.winner in sc else "none"
-        if best != current and sc[best] > sc[current] + self.cfg.margin:
-            rivals = [v for k, v in sc.items() if k not in (best, "none")]
-            if best == "none" or not rivals or sc[best] > max(rivals) + self.cfg.separation:
-                self.winner = best
+        if self._last_y is not None:
+            self._buf.append((self._last_y, u_prev, y.copy()))
+            if len(self._buf) > self.cfg.max_samples:
+                self._buf.pop(0)
+        self._last_y = y.copy()
+        self._k += 1
+        n = len(self._buf)
+        if n >= self.cfg.early_steps and self._k % self.cfg.every == 0:
+            self._scores = self._fit()
+            sc = self._scores
+            best = max(sc, key=lambda k: sc[k])
+            cur = self.winner if self.winner in sc else "none"
+            need = 1.0 if n >= self.cfg.min_steps else 4.0
+            if best != cur and sc[best] > sc[cur] + need * self.cfg.margin:
+                rivals = [v for k, v in sc.items() if k not in (best, "none")]
+                if best == "none" or not rivals or sc[best] > max(rivals) + need * self.cfg.separation:
+                    self.winner = best
         return self.winner
 
+    @staticmethod
+    def _loglik(res: np.ndarray) -> float:
+        n = len(res)
+        S = res.T @ res / n + 1e-12 * np.eye(res.shape[1])
+        return -0.5 * n * (float(np.log(np.linalg.det(S))) + res.shape[1] * (1.0 + LOG2PI))
+
+    def _fit(self) -> dict[str, float]:
+        y0 = np.array([b[0] for b in self._buf])
+        u = np.array([b[1] for b in self._buf])
+        y1 = np.array([b[2] for b in self._buf])
+        n = len(u)
+        A0, B0, C0 = self._A0, self._B0, self._C0
+        pen = 0.5 * 4 * np.log(n)
+        out: dict[str, float] = {}
+        F0 = C0 @ A0 @ np.linalg.inv(C0)
+        out["none"] = self._loglik(y1 - y0 @ F0.T - np.outer(u, C0 @ B0))
+        if "A" in self.blocks:
+            Z = y1 - np.outer(u, C0 @ B0)
+            F, *_ = np.linalg.lstsq(y0, Z, rcond=None)
+            out["A"] = self._loglik(Z - y0 @ F) - pen
+        if "C" in self.blocks:
+            c = self._gauss_newton(y0, u, y1)
+            out["C"] = self._loglik(self._res_c(c, y0, u, y1).reshape(n, 2)) - pen
+        return out
+
+    def _res_c(self, c: np.ndarray, y0: np.ndarray, u: np.ndarray, y1: np.ndarray) -> np.ndarray:
+        C = c.reshape(2, 2)
+        F = C @ self._A0 @ np.linalg.inv(C)
+        return (y1 - y0 @ F.T - np.outer(u, C @ self._B0)).ravel()
+
+    def _gauss_newton(self, y0: np.ndarray, u: np.ndarray, y1: np.ndarray) -> np.ndarray:
+        c = self._c_est.ravel().copy() if self._c_est is not None else self._C0.ravel().copy()
+        h = 1e-6
+        for _ in range(self.cfg.gn_iters):
+            r = self._res_c(c, y0, u, y1)
+            J = np.empty((len(r), 4))
+            for i in range(4):
+                cp = c.copy()
+                cp[i] += h
+                J[:, i] = (self._res_c(cp, y0, u, y1) - r) / h
+            step, *_ = np.linalg.lstsq(J, -r, rcond=None)
+            c = c + step
+            if abs(np.linalg.det(c.reshape(2, 2))) < 1e-3:   # keep C invertible
+                c = self._C0.ravel().copy()
+                break
+        self._c_est = c.reshape(2, 2)
+        return c
+
     def scores(self) -> dict[str, float]:
-        return {k: v.score for k, v in self.shadows.items()}
+        return dict(self._scores)

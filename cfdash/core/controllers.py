@@ -18,8 +18,8 @@ No controller is told the scenario's name, its shifts or their times: it sees y,
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, replace
-from typing import Callable
 
 import numpy as np
 
@@ -126,7 +126,10 @@ class Controller:
         if acfg is not None and hasattr(model, "adapt_config"):
             acfg = model.adapt_config(acfg)  # a model family may rescale epsilon / the prior for its theta
         self.adapter = Adapter(model, acfg) if (acfg and model.adaptive) else None
-        self.bank = HypothesisBank(spec.hypotheses) if (self.adapter and spec.hypotheses) else None
+        # The structural bank needs (A, B, C) in output space: the linear family has them.
+        self.bank = HypothesisBank(spec.hypotheses) if (self.adapter and spec.hypotheses and
+                                                         hasattr(model, "structural_matrices")) else None
+        self.y_prev: np.ndarray | None = None
         self.hypothesis = "none" if self.bank else None
         self.belief: Belief | None = None
         self.u_prev = 0.0
@@ -160,8 +163,11 @@ class Controller:
                 if s.smoothed > self.adapter.cfg.event_threshold:
                     self.adapter.t_event = t - 1
                     if not self.bank.open:
-                        self.bank.start(m, self.belief, t)
+                        self.bank.start(m, self.y_prev, t)
+                before = self.hypothesis
                 self.hypothesis = self.bank.observe(y, self.u_prev, t, self.adapter.t_event)
+                if self.hypothesis != before:
+                    self.adapter.t_event = t - 1   # a structural decision restarts the step schedule
                 active = self.bank.active()
                 anchor = self.bank.target()
             a = self.adapter.step(m, self.belief, self.u_prev, y, t - 1, s, active, anchor)
@@ -169,6 +175,7 @@ class Controller:
             pred = predict(m, self.belief, self.u_prev, t - 1)   # re-predict under theta[t+1]
         t2 = time.perf_counter()
         self.belief = update(m, pred, y)
+        self.y_prev = y
         b = self.belief
         D0, e0, _ = m.decoder(b.mean)
         x_hat = D0 @ b.mean + e0

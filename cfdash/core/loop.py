@@ -7,8 +7,9 @@ it, inject shifts between steps and stop it; `run_closed_loop` runs a fixed numb
 
 from __future__ import annotations
 
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass
-from typing import Any, Callable, Iterable, Protocol
+from typing import Any, Protocol
 
 import numpy as np
 

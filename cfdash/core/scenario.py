@@ -8,8 +8,9 @@ A scenario is parsed once from JSON-like dicts into frozen dataclasses; every re
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Any, Callable
+from typing import Any
 
 import numpy as np
 

@@ -7,8 +7,9 @@ seed, so every controller meets the same noise. Results are ordered by seed what
 from __future__ import annotations
 
 import sys
+from collections.abc import Iterable
 from concurrent.futures import ProcessPoolExecutor
-from typing import Any, Iterable
+from typing import Any
 
 import numpy as np
 

@@ -39,7 +39,7 @@ def test_cfi_is_bounded_at_every_step_and_bursts_at_the_shift(abrupt_cf):
     assert cfi.max() <= 1.0 + 1e-12 and m["cfi_max"] <= 1.0 + 1e-12
     assert np.all(eta <= AdaptConfig().eta_max + 1e-15) and np.all(eta[1:] > 0)
     assert cfi[:300].mean() < 0.05           # quiet regime: the model is left alone
-    assert cfi[300:400].max() == pytest.approx(1.0)  # the shift makes it re-learn at the rate limit
+    assert cfi[300:400].max() > 0.5 > cfi[:300].max()  # the shift makes it re-learn, in a burst
     drift = np.array([r["drift"] for r in recs])
     np.testing.assert_allclose(drift, cfi * AdaptConfig().epsilon, rtol=1e-9, atol=1e-15)
 

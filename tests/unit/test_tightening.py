@@ -1,7 +1,8 @@
 """Tightening against Monte Carlo frequencies of the propagated predictive distribution."""
 
-import numpy as np
 from statistics import NormalDist
+
+import numpy as np
 
 from cfdash.core.tightening import TighteningConfig, propagate_cov, tightening
 

@@ -12,10 +12,9 @@ log-likelihood log p_theta(o[t+1] | z_t, u_t) with the belief (z_t, P_t) held fi
 
 from __future__ import annotations
 
+import math
 from abc import ABC, abstractmethod
 from dataclasses import dataclass
-
-import math
 
 import numpy as np
 

@@ -63,6 +63,23 @@ class LinearModel(LatentModel):
     def param_blocks(self) -> dict[str, slice]:
         return {"A": slice(0, 4), "B": slice(4, 6), "C": slice(6, 10)}
 
+    def structural_matrices(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        return self.A, self.B, self.C
+
+    def sensitivities(self, belief: Belief, u: float):
+        """zp = A mu + B u with d zp/d theta (belief fixed) and d(C z)/d theta at z = zp; and A, C."""
+        mu = belief.mean
+        zp = self.A @ mu + self.B[:, 0] * u
+        dzp = np.zeros((2, 10))
+        dzp[0, 0:2] = mu
+        dzp[1, 2:4] = mu
+        dzp[0, 4] = u
+        dzp[1, 5] = u
+        dCz = np.zeros((2, 10))
+        dCz[0, 6:8] = zp
+        dCz[1, 8:10] = zp
+        return zp, dzp, dCz, self.A, self.C
+
     def pred_loglik_grad(self, belief: Belief, u: float, y: np.ndarray, t: int, full: bool = True) -> GradInfo:
         """Exact gradient of log N(y; C(A mu + B u), C (A P A^T + Q) C^T + R) in theta.
 
