@@ -26,10 +26,11 @@ ReLU MLP is piecewise linear, so its Jacobian is W3 diag(mask2) W2 diag(mask1) W
 horizon. The encoder is the amortised inference network of the ELBO; online the belief comes from
 the EKF on the same transition and observation model (it gives the covariance the tightening needs).
 
-Sensitivity (`sensitivity=True`, the default of `pretrained_deep`): the belief mean depends on theta
-through the filter, so the Jacobian handed to the Adapter is the total derivative of the predicted
-observation, carrying S_t = d mu_t / d theta from step to step: d zp = d f|mu + A S_t,
-S_{t+1} = d zp - K d o (recursive prediction error; dK/dtheta and dP/dtheta are neglected).
+Recursive prediction error: the belief mean depends on theta through the filter. `sensitivities`
+gives the partials a core Adapter with AdaptConfig.recursive needs to carry d mu / d theta itself;
+for a core without it, `sensitivity=True` makes `pred_loglik_grad` return the total derivative,
+carrying S_t = d mu_t / d theta from step to step: d zp = d f|mu + A S_t, S_{t+1} = d zp - K d o
+(dK/dtheta and dP/dtheta neglected). `pretrained_deep` picks whichever applies.
 
 theta (the online-adapted subset, `adapt`):
     'skip' (default)  the linear skips of transition and observation: K_f = [A | B] (nz^2 + nz) and
@@ -56,7 +57,6 @@ from .base import LOG2PI, Belief, GradInfo, LatentModel, gauss_logpdf, predict, 
 
 LV_MIN = math.log(1e-7)
 LV_MAX = math.log(1.0)
-HEADS = ("trans", "obs", "dec", "enc")
 ASSET = Path(__file__).resolve().parents[2] / "assets" / "deep_default.npz"
 FORMAT = "cfdash-deep-sssm/1"
 
@@ -503,9 +503,9 @@ def load_checkpoint(path: str | os.PathLike) -> tuple[dict[str, np.ndarray], dic
     return params, meta
 
 
-def model_from_checkpoint(path: str | os.PathLike, adapt: str = "skip") -> DeepModel:
+def model_from_checkpoint(path: str | os.PathLike, adapt: str = "skip", sensitivity: bool = False) -> DeepModel:
     params, meta = load_checkpoint(path)
-    return DeepModel(params, meta, adapt=adapt)
+    return DeepModel(params, meta, adapt=adapt, sensitivity=sensitivity)
 
 
 # ----------------------------------------------------------------------------------- pre-training
@@ -686,7 +686,7 @@ def train_deep(scenario: Scenario, cfg: TrainConfig = TrainConfig(), progress: b
                history: list | None = None) -> tuple[dict[str, np.ndarray], dict]:
     """SVI on the scenario's nominal regime; returns (params, meta) ready for `save_checkpoint`.
 
-    Data: cfg.n_traj trajectories of `simulate_nominal` (seeds 1000 seed + i), cut into windows;
+    Data: cfg.n_traj trajectories of `simulate_exciting` (seeds 1000 seed + i), cut into windows;
     held out: one more trajectory (seed 1000 seed + 999) for the ELBO and calibration figures.
     Deterministic for a given seed (torch and numpy seeded, one thread, float64).
     """
