@@ -266,12 +266,12 @@ def claims(agg: dict, traces: dict) -> list[dict]:
             w = min(100, n - ts)
             m_pre, m_burst = float(c[:ts].mean()), float(c[ts:ts + w].mean())
             m_late = float(c[n - w:].mean())
-            loc = m_burst >= 2 * m_pre and m_burst >= 2 * m_late
+            loc = m_burst >= 4 * m_pre and m_burst >= 4 * m_late
             out.append(_claim("C5", "CFI is a localised burst after the shift that decays", scn,
                               "holds" if loc else "does not hold",
                               f"mean CFI pre {_f(m_pre)}, [t_s, t_s+{w}) {_f(m_burst)}, last {w} steps {_f(m_late)}",
-                              f"holds iff mean CFI over [t_s, t_s+{w}) >= 2x the pre-shift mean and >= 2x the mean "
-                              f"of the last {w} steps (seed-mean curve)"))
+                              f"holds iff mean CFI over [t_s, t_s+{w}) >= 4x the pre-shift mean and >= 4x the mean "
+                              f"of the last {w} steps (seed-mean curve): a burst that decays to a quarter"))
         iv = mean_ci(_vals(agg, scn, "cf", "cfi_mean"))
         pointwise = float(tr["cfi"].mean(axis=0).max()) if tr is not None else None
         ok = iv.hi is not None and iv.hi <= 1 and (pointwise is None or pointwise <= 1 + 1e-9)
@@ -498,15 +498,14 @@ def main(args: argparse.Namespace) -> int:
     out = os.path.abspath(args.out)
     os.makedirs(out, exist_ok=True)
     scenarios = {n: shorten(get_scenario(n), args.steps) for n in TABLE_SCENARIOS}
-    if args.replot:  # with the scenarios as they were when the traces were made
+    if args.replot:  # recompute claims, tables and figures from DIR's stored results: no runs
         from ..core.scenario import parse_scenario
 
         with open(os.path.join(out, "results.json")) as f:
             old = json.load(f)
         scenarios = {n: parse_scenario(d) for n, d in old["scenario_specs"].items()}
-        paths = figures.make_all(out, scenarios, figures.load_traces(os.path.join(out, "traces.npz")),
-                                 note=f"model {old['meta']['model']}")
-        log.info("redrew %d figures in %s", len(paths), out)
+        traces = figures.load_traces(os.path.join(out, "traces.npz"))
+        write_outputs(out, scenarios, old["scenarios"], traces, old["meta"], old["rrd"], args.update_readme)
         return 0
     warm_models(list(scenarios.values()), [args.model])
     need = figures.traced_runs()
@@ -529,8 +528,6 @@ def main(args: argparse.Namespace) -> int:
             traces.setdefault(s, {})[c] = {k: np.stack([r["trace"][k] for r in runs]) for k in TRACE_FIELDS}
     del results
     agg = aggregate(scenarios, seeds, raw)
-    cl = claims(agg, traces)
-    fig_paths = figures.make_all(out, scenarios, traces, note=f"model {args.model}")
     figures.save_traces(os.path.join(out, "traces.npz"), traces)
     rrd = _recordings(out, scenarios, args) if not args.no_rrd else {s: None for s in TABLE_SCENARIOS}
     wall = time.perf_counter() - t_start
@@ -540,17 +537,27 @@ def main(args: argparse.Namespace) -> int:
             "runs": len(jobs), "wall_s": wall, "steps": args.steps, "delta": DELTA, "command": cmd,
             "generated": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
             "machine": f"{platform.machine()} {os.cpu_count()} cores, Python {platform.python_version()}"}
-    res = {"meta": meta, "scenario_specs": {n: sc.to_dict() for n, sc in scenarios.items()}, "scenarios": agg, "ablation": ablation_table(agg), "claims": cl,
-           "figures": fig_paths, "rrd": rrd}
+    write_outputs(out, scenarios, agg, traces, meta, rrd, args.update_readme)
+    return 0
+
+
+def write_outputs(out: str, scenarios: dict, agg: dict, traces: dict, meta: dict, rrd: dict,
+                  readme: str | None) -> None:
+    """Claims, ablation table, figures, results.json and results.md from aggregated results and traces."""
+    from . import figures
+
+    cl = claims(agg, traces)
+    fig_paths = figures.make_all(out, scenarios, traces, note=f"model {meta['model']}")
+    res = {"meta": meta, "scenario_specs": {n: sc.to_dict() for n, sc in scenarios.items()}, "scenarios": agg,
+           "ablation": ablation_table(agg), "claims": cl, "figures": fig_paths, "rrd": rrd}
     with open(os.path.join(out, "results.json"), "w") as f:
         json.dump(res, f, indent=1, default=_json_default)
     write_markdown(os.path.join(out, "results.md"), res)
-    if args.update_readme:
-        update_readme(args.update_readme, claims_markdown(cl), meta)
+    if readme:
+        update_readme(readme, claims_markdown(cl), meta)
     bad = [c for c in cl if c["verdict"] != "holds"]
-    log.info("%d runs in %.0f s; %d figures; %d/%d claims hold -> %s", len(jobs), wall, len(fig_paths),
-             len(cl) - len(bad), len(cl), out)
-    return 0
+    log.info("%d runs in %.0f s; %d figures; %d/%d claims hold -> %s", meta["runs"], meta["wall_s"],
+             len(fig_paths), len(cl) - len(bad), len(cl), out)
 
 
 def _recordings(out: str, scenarios: dict, args: argparse.Namespace) -> dict[str, str | None]:

@@ -113,3 +113,15 @@ def test_bad_arguments_exit_2_naming_the_option(tmp_path):
     p = subprocess.run([sys.executable, "-m", "cfdash.cli", "reproduce", "--out", str(tmp_path), "--seeds", "5-2"],
                        capture_output=True, text=True, timeout=60)
     assert p.returncode == 2 and "--seeds" in p.stderr
+
+
+def test_replot_rebuilds_figures_and_tables_without_running(out):
+    before = json.loads((out / "results.json").read_text())
+    (out / "S1d-cfi.png").unlink()
+    (out / "results.md").unlink()
+    p = subprocess.run([sys.executable, "-m", "cfdash.cli", "reproduce", "--out", str(out), "--replot"],
+                       capture_output=True, text=True, timeout=300)
+    assert p.returncode == 0, p.stderr[-3000:]
+    assert (out / "S1d-cfi.png").exists() and (out / "results.md").exists()
+    after = json.loads((out / "results.json").read_text())
+    assert after["claims"] == before["claims"] and after["meta"] == before["meta"]
