@@ -8,6 +8,7 @@ RMSE(x1 over [t_s + k, t_s + k + 50)) <= max(1.25 rmse_x1_pre, rmse_x1_pre + 0.0
 from __future__ import annotations
 
 import math
+from array import array
 
 import numpy as np
 
@@ -30,8 +31,10 @@ class MetricsAccumulator:
         self.Q = np.array(Q)
         self.R = R
         self.shift_times = [s.at for s in scenario.shifts]
-        self._cols: dict[str, list] = {k: [] for k in
-                                       ("x1", "x2", "u", "r", "cfi", "drift", "surprise", "viol", "qp_ok", "us")}
+        # compact typed arrays: 8 bytes per float, 1 per flag (a run of 10^5 steps holds ~7 MB)
+        self._cols: dict[str, array] = {k: array("d") for k in ("x1", "x2", "u", "r", "cfi", "drift", "surprise", "us")}
+        self._cols["viol"] = array("b")
+        self._cols["qp_ok"] = array("b")
 
     def note_shift(self, at: int) -> None:
         self.shift_times.append(at)
@@ -47,7 +50,11 @@ class MetricsAccumulator:
         return len(self._cols["x1"])
 
     def compute(self) -> dict:
-        return compute_metrics({k: np.asarray(v) for k, v in self._cols.items()}, self.scenario,
+        cols = {k: np.frombuffer(v, dtype=np.float64 if v.typecode == "d" else np.int8).copy()
+                for k, v in self._cols.items()}
+        cols["viol"] = cols["viol"].astype(bool)
+        cols["qp_ok"] = cols["qp_ok"].astype(bool)
+        return compute_metrics(cols, self.scenario,
                                self.shift_times, self.Q, self.R)
 
 

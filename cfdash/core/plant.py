@@ -19,21 +19,48 @@ from .scenario import Scenario, Shift
 class ShiftSchedule:
     """Piecewise matrix schedule M(t) for targets A, B, C."""
 
+    SETTLED = 50.0  # an exp shift counts as complete after 50 tau (kappa = 1 - e^-50)
+
     def __init__(self, base: dict[str, np.ndarray], shifts: tuple[Shift, ...] = ()):
         self.base = {k: v.copy() for k, v in base.items()}
         self.shifts: list[Shift] = []
         self._start: list[np.ndarray] = []  # M(at) for each shift, fixed when it is added
         self._final: list[np.ndarray] = []
+        # per target: (number of leading shifts folded in, their sum, the time from which it holds),
+        # so a run with a shift every few hundred steps, forever, stays O(1) per step
+        self._fold: dict[str, tuple[int, np.ndarray, float]] = {}
         for s in shifts:
             self.add(s)
 
+    def _settle_time(self, s: Shift) -> float:
+        return float(s.at) if s.profile == "step" else s.at + self.SETTLED * float(s.tau or 0.0)
+
     def _value(self, target: str, t: int, upto: int) -> np.ndarray:
-        m = self.base[target].copy()
-        for i in range(upto):
+        k0, m, t_ok = self._fold.get(target, (0, self.base[target], -np.inf))
+        if t < t_ok or k0 > upto:
+            k0, m = 0, self.base[target]
+        m = m.copy()
+        for i in range(k0, upto):
             s = self.shifts[i]
             if s.target == target and t >= s.at:
                 m = m + s.kappa(t) * (self._final[i] - self._start[i])
         return m
+
+    def _refold(self, target: str, t: int) -> None:
+        """Fold the leading shifts that are complete at t into one matrix (used for times >= t)."""
+        k0, m, t_ok = self._fold.get(target, (0, self.base[target], -np.inf))
+        k = k0
+        while k < len(self.shifts):
+            s = self.shifts[k]
+            if s.target == target:
+                ts = self._settle_time(s)
+                if ts > t:
+                    break
+                m = m + (self._final[k] - self._start[k])
+                t_ok = max(t_ok, ts)
+            k += 1
+        if k > k0:
+            self._fold[target] = (k, m, t_ok)
 
     def add(self, s: Shift) -> None:
         # M(at) includes every earlier shift evaluated at `at`.
@@ -44,7 +71,10 @@ class ShiftSchedule:
         self._final.append(final)
 
     def at(self, target: str, t: int) -> np.ndarray:
-        return self._value(target, t, len(self.shifts))
+        n = len(self.shifts)
+        if n > 8 and t % 64 == 0:
+            self._refold(target, t)
+        return self._value(target, t, n)
 
 
 class Plant:

@@ -1,0 +1,60 @@
+"""Controller step timing: median and p99 per controller, with the breakdown
+(filter, adaptation, QP build, QP solve), plant excluded.
+
+usage: python benchmarks/step_timing.py [--scenario abrupt] [--seeds 3] [--model linear] [--controllers ...]
+Prints one row per controller. The figures come from the `timing` block of each step record
+(time.perf_counter inside Controller.step); run on an otherwise idle machine for stable numbers.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import platform
+
+import numpy as np
+
+from cfdash.core import get_scenario
+from cfdash.core.loop import ClosedLoop
+
+KEYS = ["filter_us", "adapt_us", "qp_build_us", "qp_solve_us", "total_us"]
+
+
+def machine() -> str:
+    cpu = platform.processor() or platform.machine()
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                if line.startswith("model name"):
+                    cpu = line.split(":", 1)[1].strip()
+                    break
+    except OSError:
+        pass
+    return f"{cpu}, {os.cpu_count()} cores, Python {platform.python_version()}"
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--scenario", default="abrupt")
+    ap.add_argument("--seeds", type=int, default=3)
+    ap.add_argument("--model", default="linear")
+    ap.add_argument("--controllers", default="cf,cf-no-ratelimit,cf-no-tightening,fixed,robust,nominal,oracle")
+    a = ap.parse_args()
+    print(f"machine: {machine()}")
+    print(f"scenario {a.scenario}, model {a.model}, {a.seeds} seeds x 900 steps; microseconds per controller step")
+    print(f"{'controller':<18} {'median':>8} {'p99':>8}   " + "  ".join(f"{k[:-3] + ' med/p99':>18}" for k in KEYS[:-1]))
+    for c in a.controllers.split(","):
+        tm: dict[str, list[float]] = {k: [] for k in KEYS}
+        for s in range(a.seeds):
+            loop = ClosedLoop(get_scenario(a.scenario), c, a.model, s)
+            for _ in range(loop.scenario.steps):
+                r = loop.step()
+                for k in KEYS:
+                    tm[k].append(r["timing"][k])
+        arr = {k: np.array(v[20:]) for k, v in tm.items()}  # skip warm-up
+        parts = "  ".join(f"{np.median(arr[k]):>8.1f}/{np.percentile(arr[k], 99):<9.1f}" for k in KEYS[:-1])
+        print(f"{c:<18} {np.median(arr['total_us']):>8.1f} {np.percentile(arr['total_us'], 99):>8.1f}   {parts}")
+
+
+if __name__ == "__main__":
+    main()
