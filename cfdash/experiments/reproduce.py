@@ -264,14 +264,18 @@ def claims(agg: dict, traces: dict) -> list[dict]:
             ts, n = agg[scn]["shift_time"], agg[scn]["steps"]
             c = tr["cfi"].mean(axis=0)
             w = min(100, n - ts)
-            m_pre, m_burst = float(c[:ts].mean()), float(c[ts:ts + w].mean())
-            m_late = float(c[n - w:].mean())
+            # the burst: the w-step window after t_s with the largest mean CFI (a drift may peak late)
+            cs = np.concatenate([[0.0], np.cumsum(c[ts:], dtype=float)])
+            means = (cs[w:] - cs[:-w]) / w
+            k = int(np.argmax(means))
+            m_pre, m_burst, m_late = float(c[:ts].mean()), float(means[k]), float(c[n - w:].mean())
             loc = m_burst >= 4 * m_pre and m_burst >= 4 * m_late
             out.append(_claim("C5", "CFI is a localised burst after the shift that decays", scn,
                               "holds" if loc else "does not hold",
-                              f"mean CFI pre {_f(m_pre)}, [t_s, t_s+{w}) {_f(m_burst)}, last {w} steps {_f(m_late)}",
-                              f"holds iff mean CFI over [t_s, t_s+{w}) >= 4x the pre-shift mean and >= 4x the mean "
-                              f"of the last {w} steps (seed-mean curve): a burst that decays to a quarter"))
+                              f"mean CFI pre-shift {_f(m_pre)}, burst [{ts + k}, {ts + k + w}) {_f(m_burst)}, last {w} "
+                              f"steps {_f(m_late)}",
+                              f"holds iff the largest {w}-step mean CFI after t_s is >= 4x the pre-shift mean and >= 4x "
+                              f"the mean of the last {w} steps (seed-mean curve): a burst that decays to a quarter"))
         iv = mean_ci(_vals(agg, scn, "cf", "cfi_mean"))
         pointwise = float(tr["cfi"].mean(axis=0).max()) if tr is not None else None
         ok = iv.hi is not None and iv.hi <= 1 and (pointwise is None or pointwise <= 1 + 1e-9)
