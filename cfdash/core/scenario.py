@@ -306,11 +306,11 @@ SCENARIOS: dict[str, Callable[[], Scenario]] = {
                       "Paper scenario 3: A drifts from A1 to A2 (tau 120) from t=300."),
     "nominal": _paper("nominal", [], "No shift (sanity)."),
     # Safety-active: the reference asks for more than the box allows around its peaks, so x1 rides
-    # the bound; at t=300 the actuator loses 40 % of its gain and the coupling changes (A1 -> A2).
+    # the bound, and the abrupt A1 -> A2 shift at t=300 makes a mismatched model overshoot it.
     "abrupt-tight": _paper(
         "abrupt-tight",
         [{"at": T_SHIFT, "target": "A", "to": A2, "profile": "step"}],
-        "Safety-active: abrupt A1 -> A2 at t=300 with the box |x1| <= 1.05 just above the reference peaks.",
+        "Safety-active: abrupt A1 -> A2 at t=300 with |x1| <= 0.95, below the reference peaks (1): x1 rides the bound.",
         constraints={"x_max": [0.95, 3.0], "u_max": 2.0}),
 }
 PAPER_SCENARIOS = ("abrupt", "obs-drift", "gradual")
