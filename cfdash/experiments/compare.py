@@ -56,11 +56,11 @@ def mean_metrics(per_seed: list[dict]) -> dict:
     """
     out: dict[str, Any] = {}
     for k in COUNT_KEYS:
-        vals = [int(m.get(k) or 0) for m in per_seed]
-        out[k] = max(vals)
-        out[f"{k}_total"] = sum(vals)
+        counts = [int(m.get(k) or 0) for m in per_seed]
+        out[k] = max(counts)
+        out[f"{k}_total"] = sum(counts)
         if k == "violations":
-            out["violations_mean"] = float(np.mean(vals))
+            out["violations_mean"] = float(np.mean(counts))
     for k in METRIC_KEYS:
         if k in COUNT_KEYS:
             continue

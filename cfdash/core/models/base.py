@@ -102,7 +102,8 @@ class LatentModel(ABC):
         """Named groups of theta (for the prior and the reporting)."""
         raise NotImplementedError
 
-    def pred_loglik_grad(self, belief: Belief, u: float, y: np.ndarray, t: int) -> GradInfo:
+    def pred_loglik_grad(self, belief: Belief, u: float, y: np.ndarray, t: int, full: bool = True) -> GradInfo:
+        """`full=False` lets a model skip the covariance part of the gradient (Fisher scoring)."""
         raise NotImplementedError
 
     def clone(self) -> LatentModel:
