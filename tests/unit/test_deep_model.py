@@ -312,3 +312,14 @@ def test_sensitivities_match_finite_differences(adapt):
     Sa, Sb, Sc = m.structural_matrices()
     assert Sa.shape == (2, 2) and Sb.shape == (2, 1) and Sc.shape == (2, 2)
     assert np.all(np.abs(np.linalg.eigvals(Sa)) < 1.1)
+
+
+@pytest.mark.parametrize("adapt", ["skip", "head"])
+def test_mean_only_gradient_is_the_fisher_score(adapt):
+    m = deep.model_from_checkpoint(deep.ASSET, adapt=adapt)
+    b, u, y = _belief(), 0.6, np.array([0.55, -0.05])
+    full = m.pred_loglik_grad(b, u, y, 0)
+    part = m.pred_loglik_grad(b, u, y, 0, full=False)
+    np.testing.assert_allclose(part.jac, full.jac)
+    np.testing.assert_allclose(part.grad, full.jac.T @ np.linalg.solve(full.o_cov, full.innov), atol=1e-9)
+    assert part.logp == full.logp

@@ -427,7 +427,7 @@ class DeepModel(LatentModel):
         C, _ = self.observation(z0, 0)
         return A.copy(), B.copy(), C.copy()
 
-    def pred_loglik_grad(self, belief: Belief, u: float, y: np.ndarray, t: int) -> GradInfo:
+    def pred_loglik_grad(self, belief: Belief, u: float, y: np.ndarray, t: int, full: bool = True) -> GradInfo:
         """Exact gradient of the EKF one-step predictive log N(y; h(zp), C Pp C^T + R(zp)), where
         zp = f(mu, u), Pp = A P A^T + Q(mu, u), A = df/dz(mu), C = dh/dz(zp), in theta.
 
@@ -435,6 +435,7 @@ class DeepModel(LatentModel):
             d log p = g^T do + tr(W dS),   do = do|zp + C dzp,
             dS = dC Pp C^T + C Pp dC^T + C (dA P A^T + A P dA^T) C^T + diag(R * dlv_o),
         using that C and the masks are locally constant in zp (ReLU). jac = do (ny, p).
+        full=False: grad is only the mean part do^T g (what Fisher scoring uses).
         """
         mu, P = belief.mean, belief.cov
         nz = self.nz
@@ -456,12 +457,14 @@ class DeepModel(LatentModel):
         if self.adapt == "skip" and not self.sensitivity:
             # closed form of the general expression below for theta = (vec A, B, vec C)
             ny = self.ny
+            do = np.concatenate([(C[:, :, None] * mu[None, None, :]).reshape(ny, nz * nz), C * u,
+                                 np.kron(np.eye(ny), zp)], axis=1)
+            if not full:
+                return GradInfo(float(logp), do.T @ g, do, S, e)
             w = C.T @ g + Jlv.T @ (np.diag(W) * r)
             gA = np.outer(w, mu) + 2.0 * G @ A @ P
             gC = np.outer(g, zp) + 2.0 * W @ C @ Pp
             grad = np.concatenate([gA.ravel(), w * u, gC.ravel()])
-            do = np.concatenate([(C[:, :, None] * mu[None, None, :]).reshape(ny, nz * nz), C * u,
-                                 np.kron(np.eye(ny), zp)], axis=1)
             return GradInfo(float(logp), grad, do, S, e)
         dzp, dA, dod, dC = self._dtheta(mu, u, zp, rf, ro)
         if self.sensitivity:
@@ -472,6 +475,8 @@ class DeepModel(LatentModel):
         if self.sensitivity:
             K = Pp @ C.T @ Sinv
             self._sens = dzp - K @ do
+        if not full:
+            return GradInfo(float(logp), g @ do, do, S, e)
         dR = r[:, None] * (Jlv @ dzp)                           # (ny, p)
         grad = g @ do + np.diag(W) @ dR
         grad += 2.0 * np.einsum("ack,ca->k", dA, P @ A.T @ G)
