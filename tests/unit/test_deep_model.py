@@ -323,3 +323,16 @@ def test_mean_only_gradient_is_the_fisher_score(adapt):
     np.testing.assert_allclose(part.jac, full.jac)
     np.testing.assert_allclose(part.grad, full.jac.T @ np.linalg.solve(full.o_cov, full.innov), atol=1e-9)
     assert part.logp == full.logp
+
+
+def test_structural_matrices_are_a_least_squares_stand_in(shipped):
+    m = shipped
+    A, B, C = m.structural_matrices()
+    Ao, Bo, Co = m.structural_matrices("origin")
+    # the plant's tanh bend (slope 1 at 0, ~0.4 at |x1| = 1.2) is averaged: A11 below its value at 0
+    assert A[0, 0] < Ao[0, 0] - 0.01
+    np.testing.assert_allclose(B, Bo, atol=0.01)
+    np.testing.assert_allclose(C, Co, atol=0.01)
+    z = np.array([0.3, -0.4])
+    f = (lambda t: t[0] @ z + t[1][:, 0] * 0.5 + t[2])(m.transition(z, 0.5, 0))
+    assert np.abs(A @ z + B[:, 0] * 0.5 - f).max() < 0.02

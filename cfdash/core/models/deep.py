@@ -419,13 +419,33 @@ class DeepModel(LatentModel):
         dzp, _, dod, _ = self._dtheta(mu, u, zp, rf, ro)
         return zp, dzp, dod, rf.Jm[:, :self.nz], ro.Jm
 
-    def structural_matrices(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """(A, B, C): the transition and observation linearised at the latent point that decodes to
-        the physical origin, u = 0 (the centre of the nominal regime)."""
-        z0 = self.initial_belief().mean
-        A, B, _ = self.transition(z0, 0.0, 0)
-        C, _ = self.observation(z0, 0)
-        return A.copy(), B.copy(), C.copy()
+    def structural_matrices(self, region: str = "fit") -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(A, B, C): one linear model standing for the deep one in the nominal regime.
+
+        region='fit' (default): least squares of the mean transition and observation over a fixed
+        cloud of operating points (x uniform in +-1.2 per axis, mapped to z by the decoder's skip,
+        u uniform in +-0.9 u_max of the training data), so the tanh bend is averaged the way a
+        linear fit of the plant averages it. region='origin': the Jacobians at the latent origin.
+        """
+        nz = self.nz
+        if region == "origin":
+            z0 = self.initial_belief().mean
+            A, B, _ = self.transition(z0, 0.0, 0)
+            C, _ = self.observation(z0, 0)
+            return A.copy(), B.copy(), C.copy()
+        rng = np.random.default_rng(12345)
+        n = 400
+        x = rng.uniform(-1.2, 1.2, (n, self.nx))
+        z = x @ np.linalg.pinv(self.d.K).T
+        u_max = float(self.meta.get("plant_key", [2.0])[-1])
+        u = rng.uniform(-0.9, 0.9, n) * u_max
+        a = np.hstack([z, u[:, None]])
+        fz, _, _ = self.f.batch(a)
+        hz, _, _ = self.o.batch(z)
+        one = np.ones((n, 1))
+        W, *_ = np.linalg.lstsq(np.hstack([a, one]), fz, rcond=None)
+        V, *_ = np.linalg.lstsq(np.hstack([z, one]), hz, rcond=None)
+        return W[:nz].T.copy(), W[nz:nz + 1].T.copy(), V[:nz].T.copy()
 
     def pred_loglik_grad(self, belief: Belief, u: float, y: np.ndarray, t: int, full: bool = True) -> GradInfo:
         """Exact gradient of the EKF one-step predictive log N(y; h(zp), C Pp C^T + R(zp)), where
