@@ -71,7 +71,7 @@ def mean_metrics(per_seed: list[dict]) -> dict:
         if isinstance(vals[0], list):
             out[k] = np.mean(np.array(vals, dtype=float), axis=0).tolist()
         else:
-            out[k] = float(np.mean(vals))
+            out[k] = float(np.mean(np.asarray(vals, dtype=float)))
     return out
 
 
