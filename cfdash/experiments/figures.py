@@ -209,6 +209,7 @@ def compare(path: str, sc: Scenario, tr: Traces, ctrls: tuple[str, ...], title: 
     t = _t(tr[ctrls[0]])
     ax[0].plot(t, tr[ctrls[0]]["r"][0], color="k", ls=":", lw=1.0, label="$r_t$")
     n = 0
+    rm = {c: rolling_rmse(tr[c]["x1"] - tr[c]["r"]) for c in ctrls}
     for j, c in enumerate(ctrls):
         d = tr[c]
         n = d["x1"].shape[0]
@@ -218,10 +219,17 @@ def compare(path: str, sc: Scenario, tr: Traces, ctrls: tuple[str, ...], title: 
         if same:  # e.g. robust = nominal when the margin is never active: say so, the curves coincide
             label += f" (= {_label(same[0])})"
         ax[0].plot(t, d["x1"].mean(axis=0), color=_color(c), lw=1.0, label=label, ls=ls)
-        band(ax[1], t, rolling_rmse(d["x1"] - d["r"]), _color(c), label, alpha=0.15, ls=ls)
+        band(ax[1], t, rm[c], _color(c), label, alpha=0.15, ls=ls)
     ax[0].set_ylabel("$x_1$ (mean)")
     ax[1].set_ylabel(f"RMSE($x_1 - r$), last {ROLL} steps")
-    ax[1].set_ylim(bottom=0)
+    top = max(float(np.percentile(v, BAND[1], axis=0).max()) for v in rm.values())
+    typical = float(np.median([v.mean(axis=0).max() for v in rm.values()]))
+    if top > 4 * typical:  # one controller diverges: a log axis keeps the others readable
+        ax[1].set_yscale("log")
+        ax[1].set_ylim(bottom=0.5 * min(float(v.mean(axis=0)[ROLL:].min()) for v in rm.values()))
+        ax[1].set_ylabel(f"RMSE($x_1 - r$), last {ROLL} steps (log)")
+    else:
+        ax[1].set_ylim(bottom=0)
     for a in ax:
         mark_shift(a, sc)
     _legend(ax[0])

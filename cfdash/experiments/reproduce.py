@@ -329,7 +329,7 @@ def claims(agg: dict, traces: dict) -> list[dict]:
             va, vc = sum(_vals(agg, scn, abl, "violations")), sum(_vals(agg, scn, "cf", "violations"))
             parts.append(f"violations {va} vs cf {vc}")
             if _identical(agg, scn, abl, "cf"):
-                parts.insert(0, "identical to cf in every seed (the removed mechanism never acted)")
+                parts.insert(0, "identical to cf in every seed (removing it changed nothing here)")
             degraded |= va > vc
             hits.append(degraded)
             v = "holds" if degraded else ("does not hold (better than cf)" if better and va <= vc else "does not hold")
