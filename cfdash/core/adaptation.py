@@ -189,6 +189,7 @@ class HypothesisConfig:
     window: int = 200             # the bank stays open this many steps after the last surprise event
     min_steps: int = 30           # samples before the first decision ...
     early_steps: int = 10         # ... unless the evidence is overwhelming (4 x margin) after this many
+    restart_surprise: float = 25.0  # a normalised surprise this large restarts an open bank
     max_samples: int = 300        # the fit uses at most the latest this many samples
     every: int = 5                # refit every this many steps
     gn_iters: int = 3             # Gauss-Newton iterations per refit of the sensor hypothesis

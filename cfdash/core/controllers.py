@@ -162,7 +162,10 @@ class Controller:
             if self.bank is not None:
                 if s.smoothed > self.adapter.cfg.event_threshold:
                     self.adapter.t_event = t - 1
-                    if not self.bank.open:
+                    # open on an event; start afresh on an abrupt one (a spike far above the level
+                    # that opened the bank), so samples from before it do not mix into the fits
+                    if not self.bank.open or (s.centred > self.bank.cfg.restart_surprise
+                                              and t - self.bank.opened_at[-1] > self.bank.cfg.early_steps):
                         self.bank.start(m, self.y_prev, t)
                 before = self.hypothesis
                 self.hypothesis = self.bank.observe(y, self.u_prev, t, self.adapter.t_event)
