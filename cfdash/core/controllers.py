@@ -186,22 +186,40 @@ class Controller:
         # linearise along the previous plan, propagate the covariance, tighten, solve
         zs, us = self.mpc.linearisation_points(b.mean)
         trans = m.transitions_along(zs, us, t)
-        z_nom = np.empty((self.N, m.nz))
-        z = b.mean
-        for k in range(self.N):
-            A, B, c = trans[k]
-            z = A @ z + B[:, 0] * us[k] + c
-            z_nom[k] = z
-        decs = m.decoders_along(z_nom)
+        constant = all(tr is trans[0] for tr in trans)   # time-invariant over the horizon
+        if getattr(m, "constant_decoder", False):
+            decs = [m.decoder(b.mean)] * self.N
+        else:
+            z_nom = np.empty((self.N, m.nz))
+            z = b.mean
+            for k in range(self.N):
+                A, B, c = trans[k]
+                z = A @ z + B[:, 0] * us[k] + c
+                z_nom[k] = z
+            decs = m.decoders_along(z_nom)
         if self.spec.tighten is not None:
-            Qs = [m.process_cov(zs[k], float(us[k])) for k in range(self.N)]
-            covs = propagate_cov(b.cov, [tr[0] for tr in trans], Qs)
-            pv = np.array([np.diag(D @ P @ D.T + Rx) for (D, _, Rx), P in zip(decs, covs)])
+            if constant:
+                Q = m.process_cov(zs[0], float(us[0]))
+                covs = propagate_cov(b.cov, [trans[0][0]] * self.N, [Q] * self.N)
+            else:
+                Qs = [m.process_cov(zs[k], float(us[k])) for k in range(self.N)]
+                covs = propagate_cov(b.cov, [tr[0] for tr in trans], Qs)
+            P = np.array(covs)
+            if decs[0] is decs[-1]:
+                D, _, Rx = decs[0]
+                pv = np.einsum("ij,kjl,il->ki", D, P, D) + np.diag(Rx)
+            else:
+                Ds = np.array([d[0] for d in decs])
+                pv = np.einsum("kij,kjl,kil->ki", Ds, P, Ds) + np.array([np.diag(d[2]) for d in decs])
             beta = tightening(self.spec.tighten, self.x_max, pv, self.monitor.s_bar)
         else:
             beta = np.zeros((self.N, m.nx))
         res = self.mpc.solve(b.mean, trans, decs, ref, beta)
-        x_plan = np.array([D @ zk + e for (D, e, _), zk in zip(decs, res.z_plan)])
+        if decs[0] is decs[-1]:
+            D, e, _ = decs[0]
+            x_plan = res.z_plan @ D.T + e
+        else:
+            x_plan = np.array([D @ zk + e for (D, e, _), zk in zip(decs, res.z_plan)])
         t4 = time.perf_counter()
         self.u_prev = res.u
         timing = {"filter_us": (t1 - t0 + t3 - t2) * 1e6, "adapt_us": (t2 - t1) * 1e6,

@@ -18,6 +18,7 @@ Lemma 1 uses the latter). beta is capped at `cap` * x_max so the tightened box n
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import lru_cache
 from statistics import NormalDist
 
 import numpy as np
@@ -44,11 +45,16 @@ class TighteningConfig:
 
     def quantile_for(self, nx: int, horizon: int = 10) -> float:
         d = self.delta / (2 * nx * horizon) if self.joint else self.delta
-        return NormalDist().inv_cdf(1.0 - d)
+        return _quantile(d)
 
     @property
     def quantile(self) -> float:
         return self.quantile_for(2, 10)
+
+
+@lru_cache(maxsize=64)
+def _quantile(d: float) -> float:
+    return NormalDist().inv_cdf(1.0 - d)
 
 
 def propagate_cov(Sigma0: np.ndarray, As: list[np.ndarray], Qs: list[np.ndarray]) -> list[np.ndarray]:

@@ -15,6 +15,7 @@ from .base import LatentModel
 class TrueModel(LatentModel):
     family = "true"
     adaptive = False
+    constant_decoder = True
 
     def __init__(self, plant: Plant):
         self.plant = plant
