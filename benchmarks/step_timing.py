@@ -10,27 +10,17 @@ from __future__ import annotations
 
 import argparse
 import os
-import platform
+import sys
 
 import numpy as np
 
 from cfdash.core import get_scenario
 from cfdash.core.loop import ClosedLoop
 
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+from service_common import machine  # noqa: E402
+
 KEYS = ["filter_us", "adapt_us", "qp_build_us", "qp_solve_us", "total_us"]
-
-
-def machine() -> str:
-    cpu = platform.processor() or platform.machine()
-    try:
-        with open("/proc/cpuinfo") as f:
-            for line in f:
-                if line.startswith("model name"):
-                    cpu = line.split(":", 1)[1].strip()
-                    break
-    except OSError:
-        pass
-    return f"{cpu}, {os.cpu_count()} cores, Python {platform.python_version()}"
 
 
 def main() -> None:
@@ -40,7 +30,7 @@ def main() -> None:
     ap.add_argument("--model", default="linear")
     ap.add_argument("--controllers", default="cf,cf-no-ratelimit,cf-no-tightening,fixed,robust,nominal,oracle")
     a = ap.parse_args()
-    print(f"machine: {machine()}")
+    print(machine())
     print(f"scenario {a.scenario}, model {a.model}, {a.seeds} seeds x 900 steps; microseconds per controller step")
     print(f"{'controller':<18} {'median':>8} {'p99':>8}   " + "  ".join(f"{k[:-3] + ' med/p99':>18}" for k in KEYS[:-1]))
     for c in a.controllers.split(","):

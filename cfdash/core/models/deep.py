@@ -673,27 +673,11 @@ def _calibrate_noise(torch, trans, obs, dec, X, Ob, U, iters: int, lr: float) ->
 
 def simulate_exciting(scenario: Scenario, steps: int, seed: int, u_frac: float):
     """The base plant (no shifts) under a random multi-level input, levels uniform in +-u_frac u_max
-    held 1-20 steps (the generator of linear.simulate_nominal, with the amplitude owned here so the
-    shipped checkpoint does not move when the linear family retunes its own data)."""
-    from .linear import TrainingData
+    held 1-20 steps (linear.simulate_nominal, with the amplitude owned here so the shipped
+    checkpoint does not move when the linear family retunes its own data)."""
+    from .linear import simulate_nominal
 
-    rng = np.random.default_rng(seed)
-    A, B, C = scenario.A, scenario.B, scenario.C
-    x = np.zeros(2)
-    xs, ys, us = [x.copy()], [], []
-    u, hold = 0.0, 0
-    for _ in range(steps):
-        if hold <= 0:
-            u = rng.uniform(-u_frac, u_frac) * scenario.u_max
-            hold = int(rng.integers(1, 21))
-        hold -= 1
-        ys.append(C @ x + scenario.sigma_v * rng.standard_normal(2))
-        us.append(u)
-        x = A @ x + B[:, 0] * u + np.array([scenario.rho * np.tanh(x[0]), 0.0]) \
-            + scenario.sigma_w * rng.standard_normal(2)
-        xs.append(x.copy())
-    ys.append(C @ x + scenario.sigma_v * rng.standard_normal(2))
-    return TrainingData(np.array(xs), np.array(ys), np.array(us))
+    return simulate_nominal(scenario, steps=steps, seed=seed, u_frac=u_frac)
 
 
 def _windows(datas, W: int, stride: int):
