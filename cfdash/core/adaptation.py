@@ -184,8 +184,8 @@ class HypothesisConfig:
     """Competing structural explanations of a surprise, compared by windowed likelihood (BIC)."""
 
     hypotheses: tuple[tuple[str, tuple[str, ...]], ...] = (("A", ("A",)), ("C", ("C",)))
-    margin: float = 3.0           # nats a hypothesis must gain over the current winner ...
-    separation: float = 3.0       # ... and over every rival hypothesis (else: ambiguous, keep the winner)
+    margin: float = 2.0           # nats a hypothesis must gain over the current winner (Bayes factor e^2) ...
+    separation: float = 2.0       # ... and over every rival hypothesis (else: ambiguous, keep the winner)
     window: int = 200             # the bank stays open this many steps after the last surprise event
     min_steps: int = 30           # samples before the first decision ...
     early_steps: int = 10         # ... unless the evidence is overwhelming (4 x margin) after this many
