@@ -240,6 +240,7 @@ def test_cli_refuses_public_bind_without_token(tmp_path):
 def test_sse_stream_sends_state_steps_shift_and_ends_with_final_state(client):
     rid = _start(client, steps=None, rate_hz=400)
     events: list[tuple[str, dict]] = []
+    sent = set()
     with client.stream("GET", f"/runs/{rid}/stream") as s:
         ev = None
         for line in s.iter_lines():
@@ -248,9 +249,12 @@ def test_sse_stream_sends_state_steps_shift_and_ends_with_final_state(client):
             elif line.startswith("data:"):
                 events.append((ev, json.loads(line[5:])))
                 steps = [d for e, d in events if e == "step"]
-                if len(steps) == 30:
+                # once each: a shift or state event can arrive while the step count is still 30 or 60
+                if len(steps) >= 30 and "shift" not in sent:
+                    sent.add("shift")
                     client.post(f"/runs/{rid}/shifts", json=SHIFT)
-                if len(steps) == 60:
+                if len(steps) >= 60 and "stop" not in sent:
+                    sent.add("stop")
                     client.post(f"/runs/{rid}/stop")
     kinds = [e for e, _ in events]
     assert kinds[0] == "state" and events[0][1]["state"] == "running"
