@@ -5,14 +5,17 @@ Normalised    s_t = S_t - E[S_t] = (e^T S^-1 e - p) / 2          (zero mean, uni
               S_norm_t = max(s_t, 0); s_bar_t = EWMA of s_t (the signal used for steps and tightening)
 
 Update        theta[t+1] = theta[t] + alpha_t Delta_t,
-              Delta_t = F_t^-1 (grad log p - Lambda (theta_t - theta_0))
-where F_t is an exponentially weighted Gauss-Newton information (J^T S^-1 J + Lambda) and Lambda a
-weak Gaussian prior around the pre-trained theta_0: it only decides the directions the data leave
-free (the similarity transforms that make an A-shift and a C-shift look alike in output space).
-With this scaling alpha_t = 1 would be a full recursive-least-squares step; alpha_t is the forgetting.
+              Delta_t = F_t^-1 (J_t^T S^-1 e_t - Lambda (theta_t - theta_0))      (Fisher scoring)
+where e_t is the innovation, J_t = d(predicted o)/d(theta) is the TOTAL derivative through the belief
+(psi_t = d mu_t / d theta is carried by the filter with its gain held fixed: recursive prediction
+error), F_t an exponentially weighted Gauss-Newton information J^T S^-1 J, and Lambda a weak
+Gaussian prior around the pre-trained theta_0. With this scaling alpha_t = 1 would be a full
+recursive-least-squares step; alpha_t acts as the forgetting. Only the blocks chosen by the
+`HypothesisBank` (dynamics A or sensor C) move; the others hold, or return to the model at the
+last surprise event while the bank is open.
 
 Step size     eta_t = eta_min + (eta_max - eta_min) / (1 + (t - t_event) / decay_steps),
-              t_event = the last step where s_bar exceeded `event_threshold` (a surprise event);
+              t_event = the last surprise event (s_bar > `event_threshold`) or structural decision;
 policies      'boost':    alpha_t = eta_t                      (surprise raises eta via events)
               'theorem1': alpha_t = eta_t / (1 + S_norm_t)     (the paper's Theorem 1)
 Rate limit    if ||alpha_t Delta_t|| > epsilon it is scaled to epsilon, so
