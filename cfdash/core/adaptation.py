@@ -28,7 +28,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .models.base import LOG2PI, Belief, LatentModel, inv_sym, predict
+from .models.base import LOG2PI, Belief, LatentModel, Predictive, inv_sym, predict
 
 
 @dataclass(frozen=True)
@@ -85,9 +85,9 @@ class AdaptStep:
     eta: float
     cfi: float
     drift: float
-    grad_norm: float
     delta_norm: float   # ||Delta_t||, the update direction before alpha and the rate limit
     limited: bool
+    pred: Predictive    # one-step predictive of o[t+1] under the updated theta
 
 
 class Adapter:
@@ -131,10 +131,7 @@ class Adapter:
         c = self.cfg
         if s.smoothed > c.event_threshold:
             self.t_event = t
-        try:
-            gi = model.pred_loglik_grad(belief, u, y, t, full=not c.scoring)
-        except TypeError:  # a model without the `full` switch
-            gi = model.pred_loglik_grad(belief, u, y, t)
+        gi = model.pred_loglik_grad(belief, u, y, t, full=not c.scoring)
         theta = model.get_params()
         Sinv = inv_sym(gi.o_cov)
         J = gi.jac
@@ -174,12 +171,12 @@ class Adapter:
             n = c.epsilon
             limited = True
         model.set_params(theta + step)
+        pred = predict(model, belief, u, t)   # the predictive under theta[t+1], for the filter too
         if sens is not None:
-            pred = predict(model, belief, u, t)
             K = (inv_sym(pred.o_cov) @ (pred.C @ pred.z_cov)).T
             self.psi = (np.eye(len(K)) - K @ pred.C) @ sens[0] - K @ sens[1]
-        return AdaptStep(alpha=alpha, eta=eta, cfi=n / c.epsilon, drift=n,
-                         grad_norm=float(np.linalg.norm(gi.grad)), delta_norm=dn, limited=limited)
+        return AdaptStep(alpha=alpha, eta=eta, cfi=n / c.epsilon, drift=n, delta_norm=dn, limited=limited,
+                         pred=pred)
 
 
 @dataclass(frozen=True)

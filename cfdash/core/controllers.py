@@ -175,7 +175,7 @@ class Controller:
                 anchor = self.bank.target()
             a = self.adapter.step(m, self.belief, self.u_prev, y, t - 1, s, active, anchor)
             alpha, eta, cfi, drift, dnorm = a.alpha, a.eta, a.cfi, a.drift, a.delta_norm
-            pred = predict(m, self.belief, self.u_prev, t - 1)   # re-predict under theta[t+1]
+            pred = a.pred   # the adapter's predictive under theta[t+1]
         t2 = time.perf_counter()
         self.belief = update(m, pred, y)
         self.y_prev = y
