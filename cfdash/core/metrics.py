@@ -7,7 +7,6 @@ RMSE(x1 over [t_s + k, t_s + k + 50)) <= max(1.25 rmse_x1_pre, rmse_x1_pre + 0.0
 
 from __future__ import annotations
 
-import math
 from array import array
 
 import numpy as np
@@ -73,13 +72,13 @@ def compute_metrics(c: dict[str, np.ndarray], scenario: Scenario, shift_times: l
     rec = None
     if pre is not None:
         thr = max(1.25 * pre, pre + 0.02)
-        sq = e1 ** 2
-        cs = np.concatenate([[0.0], np.cumsum(sq)])
-        for k in range(0, n - ts - RECOVERY_WINDOW + 1):
-            a = ts + k
-            if math.sqrt((cs[a + RECOVERY_WINDOW] - cs[a]) / RECOVERY_WINDOW) <= thr:
-                rec = k
-                break
+        cs = np.concatenate([[0.0], np.cumsum(e1 ** 2)])
+        starts = np.arange(ts, n - RECOVERY_WINDOW + 1)
+        if len(starts):
+            # vectorised: this runs on every metrics read of a live run of any length
+            ok = np.sqrt((cs[starts + RECOVERY_WINDOW] - cs[starts]) / RECOVERY_WINDOW) <= thr
+            if ok.any():
+                rec = int(np.argmax(ok))
     us = c["us"]
     return {
         "rmse_x1_pre": pre,
