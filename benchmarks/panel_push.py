@@ -26,14 +26,13 @@ def _pct(xs: list[float]) -> str:
 
 
 def bench_push(pushes: int) -> None:
-    from cfdash.core.loop import ClosedLoop
-    from cfdash.core.scenario import get_scenario
+    from cfdash.core.registry import get_scenario, make_loop
     from server import panel_views as pv
     from server.panel import Panel
 
     sc = get_scenario("abrupt").with_steps(2000)
-    a = ClosedLoop(sc, "cf", sinks=[lambda r: None])
-    b = ClosedLoop(sc, "nominal", sinks=[lambda r: None])
+    a = make_loop(sc, "cf", sinks=[lambda r: None])
+    b = make_loop(sc, "nominal", sinks=[lambda r: None])
     ra = [a.step() for _ in range(2000)]
     rb = [b.step() for _ in range(2000)]
 

@@ -18,8 +18,7 @@ import time
 
 from service_common import machine, rss_mb
 
-from cfdash.core.loop import ClosedLoop
-from cfdash.core.scenario import get_scenario
+from cfdash.core.registry import get_scenario, make_loop
 from server.manager import RunManager
 
 
@@ -61,7 +60,7 @@ def main() -> None:
         m.shutdown()
     if not a.no_bare:
         gc.collect()
-        loop = ClosedLoop(get_scenario("abrupt").with_steps(a.steps), "cf", plan_in_record=False)
+        loop = make_loop(get_scenario("abrupt").with_steps(a.steps), "cf", plan_in_record=False)
         bs = []
         for i in range(a.steps):
             loop.step()

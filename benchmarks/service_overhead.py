@@ -20,14 +20,13 @@ import time
 import numpy as np
 from service_common import machine, stats
 
-from cfdash.core.loop import ClosedLoop
-from cfdash.core.scenario import get_scenario
+from cfdash.core.registry import get_scenario, make_loop
 from server.manager import RunManager
 
 
 def bare(scenario: str, controller: str, steps: int, seed: int, plan: bool) -> tuple[np.ndarray, float]:
     sc = get_scenario(scenario).with_steps(steps)
-    loop = ClosedLoop(sc, controller, "linear", seed, plan_in_record=plan)
+    loop = make_loop(sc, controller, "linear", seed, plan_in_record=plan)
     dt = np.empty(steps)
     c0 = time.process_time()
     for i in range(steps):

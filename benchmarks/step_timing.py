@@ -15,7 +15,7 @@ import sys
 import numpy as np
 
 from cfdash.core import get_scenario
-from cfdash.core.loop import ClosedLoop
+from cfdash.core.registry import make_loop
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 from service_common import machine  # noqa: E402
@@ -36,7 +36,7 @@ def main() -> None:
     for c in a.controllers.split(","):
         tm: dict[str, list[float]] = {k: [] for k in KEYS}
         for s in range(a.seeds):
-            loop = ClosedLoop(get_scenario(a.scenario), c, a.model, s)
+            loop = make_loop(get_scenario(a.scenario), c, a.model, s)
             for _ in range(loop.scenario.steps):
                 r = loop.step()
                 for k in KEYS:

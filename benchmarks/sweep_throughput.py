@@ -17,7 +17,7 @@ import time
 
 import numpy as np
 
-from cfdash.core.scenario import get_scenario
+from cfdash.core.registry import get_scenario
 from cfdash.experiments.sweep import run_jobs, run_one, warm_models
 
 

@@ -19,7 +19,7 @@ from typing import Any
 # Sub-commands that live with their feature: module path -> it provides add_arguments(p) and main(args).
 PLUGINS = {
     "serve": ("server.cli", "run the HTTP service with the live panel"),
-    "train": ("cfdash.core.models.deep_cli", "train the deep SSSM checkpoint"),
+    "train": ("cfdash.training.cli", "train the deep SSSM checkpoint"),
     "reproduce": ("cfdash.experiments.reproduce", "reproduce the paper's figures and claims"),
     "sweep": ("cfdash.experiments.sweep", "Monte Carlo sweeps on a local pool or Ray"),
 }
@@ -30,7 +30,8 @@ class CliError(Exception):
 
 
 def _scenario(args: argparse.Namespace):
-    from .core.scenario import get_scenario, load_scenario_file
+    from .core.registry import get_scenario
+    from .core.scenario import load_scenario_file
 
     if args.scenario_file:
         return load_scenario_file(args.scenario_file)
@@ -47,7 +48,7 @@ def _add_common(p: argparse.ArgumentParser) -> None:
 
 
 def cmd_run(args: argparse.Namespace) -> int:
-    from .core.loop import run_closed_loop
+    from .core.registry import run_closed_loop
 
     sc = _scenario(args)
     if args.steps is not None and args.steps < 1:
@@ -78,14 +79,14 @@ def cmd_run(args: argparse.Namespace) -> int:
 
 
 def cmd_compare(args: argparse.Namespace) -> int:
-    from .core.controllers import CONTROLLERS
+    from .core.registry import controller_names
     from .experiments.compare import compare, format_table, parse_seeds
 
     sc = _scenario(args)
     ctrls = [c.strip() for c in args.controllers.split(",") if c.strip()]
     for c in ctrls:
-        if c not in CONTROLLERS:
-            raise CliError(f"--controllers: unknown controller {c!r}; known: {', '.join(CONTROLLERS)}")
+        if c not in controller_names():
+            raise CliError(f"--controllers: unknown controller {c!r}; known: {', '.join(controller_names())}")
     try:
         seeds = parse_seeds(args.seeds)
     except ValueError as e:

@@ -51,7 +51,6 @@ class QPResult:
     status: str
     ok: bool
     iters: int
-    build_us: float
     solve_us: float
     fallback: bool
 
@@ -171,7 +170,6 @@ class BMPC:
                         max_iter=cfg.max_iter, warm_starting=True, polishing=False, verbose=False)
         self.prev_z: np.ndarray | None = None
         self.prev_u: np.ndarray | None = None
-        self.last_D_key: bytes | None = None
 
     def _set_A(self, k: int, A: np.ndarray, B: np.ndarray) -> None:
         self.slotvalA[self.slot_B[k]] = -B
@@ -191,13 +189,14 @@ class BMPC:
         us = np.concatenate([self.prev_u[1:], self.prev_u[-1:]])
         return zs, us
 
-    def solve(self, z0: np.ndarray, trans: list, decs: list, r: np.ndarray, beta: np.ndarray) -> QPResult:
+    def solve(self, z0: np.ndarray, trans: list, decs: list, r: np.ndarray, beta: np.ndarray,
+              time_invariant: bool = False, constant_decoder: bool = False) -> QPResult:
         """trans: N tuples (A_k, B_k, c_k) for k = 0..N-1; decs: N tuples (D_k, e_k, Rx) for z_1..z_N;
-        r: (N, nx) physical references for x_1..x_N; beta: (N, nx) tightening."""
-        t0 = time.perf_counter()
+        r: (N, nx) physical references for x_1..x_N; beta: (N, nx) tightening. `time_invariant` /
+        `constant_decoder`: every trans / decs entry is the same (the model declares it)."""
         N, nz, nx = self.N, self.nz, self.nx
         sl = self._slots
-        if trans[0] is trans[-1] and all(tr is trans[0] for tr in trans):
+        if time_invariant:
             A, B, c = trans[0]   # time-invariant model over the horizon (linear family)
             As, Bs, cs = np.broadcast_to(A, (N, nz, nz)), np.broadcast_to(B[:, 0], (N, nz)), np.broadcast_to(c, (N, nz))
         else:
@@ -212,7 +211,7 @@ class BMPC:
         r_u, r_hi, r_lo, r_s, _ = self.rows
         self.l[0:N * nz] = beq.ravel()
         self.u[0:N * nz] = beq.ravel()
-        if decs[0] is decs[-1] and all(d is decs[0] for d in decs):
+        if constant_decoder:
             D, e, _ = decs[0]
             Ds, es = np.broadcast_to(D, (N, nx, nz)), np.broadcast_to(e, (N, nx))
         else:
@@ -258,7 +257,7 @@ class BMPC:
             self.prev_z, self.prev_u = z_plan, u_plan
             self.prob.warm_start(x=np.zeros(self.nv))
         return QPResult(u=float(u_plan[0]), z_plan=z_plan, u_plan=u_plan, status=str(status), ok=ok,
-                        iters=int(res.info.iter), build_us=(t1 - t0) * 1e6, solve_us=(t2 - t1) * 1e6,
+                        iters=int(res.info.iter), solve_us=(t2 - t1) * 1e6,
                         fallback=fallback)
 
     def dense_problem(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:

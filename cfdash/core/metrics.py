@@ -11,6 +11,7 @@ from array import array
 
 import numpy as np
 
+from .bmpc import MPCConfig
 from .scenario import Scenario
 
 METRIC_KEYS = ["rmse_x1_pre", "rmse_x1_transient", "rmse_x1_post", "rmse_x2_post", "cost_post", "violations",
@@ -20,12 +21,17 @@ TRANSIENT = 100
 RECOVERY_WINDOW = 50
 
 
+def recovery_threshold(rmse_pre: float) -> float:
+    """The x1 RMSE a 50-step window must reach to count as recovered: max(1.25 pre, pre + 0.02)."""
+    return max(1.25 * rmse_pre, rmse_pre + 0.02)
+
+
 def _rmse(a: np.ndarray) -> float | None:
     return float(np.sqrt(np.mean(a * a))) if len(a) else None
 
 
 class MetricsAccumulator:
-    def __init__(self, scenario: Scenario, Q: tuple[float, float] = (8.0, 3.0), R: float = 0.05):
+    def __init__(self, scenario: Scenario, Q: tuple[float, float] = MPCConfig.Q, R: float = MPCConfig.R):
         self.scenario = scenario
         self.Q = np.array(Q)
         self.R = R
@@ -71,7 +77,7 @@ def compute_metrics(c: dict[str, np.ndarray], scenario: Scenario, shift_times: l
     cost = Q[0] * e1[post_sl] ** 2 + Q[1] * e2[post_sl] ** 2 + R * c["u"][post_sl] ** 2
     rec = None
     if pre is not None:
-        thr = max(1.25 * pre, pre + 0.02)
+        thr = recovery_threshold(pre)
         cs = np.concatenate([[0.0], np.cumsum(e1 ** 2)])
         starts = np.arange(ts, n - RECOVERY_WINDOW + 1)
         if len(starts):

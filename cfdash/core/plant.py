@@ -81,6 +81,7 @@ class Plant:
     """Simulates the true system; only `oracle` may read `matrices(t)`."""
 
     def __init__(self, scenario: Scenario, seed: int):
+        self.seed = seed
         self.scenario = scenario
         self.schedule = ShiftSchedule({"A": scenario.A, "B": scenario.B, "C": scenario.C},
                                       scenario.shifts)

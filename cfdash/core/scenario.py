@@ -284,7 +284,7 @@ def parse_scenario(d: Any) -> Scenario:
                     reference=ref, x_max=x_max, u_max=u_max, shifts=shifts, description=desc)
 
 
-# ----------------------------------------------------------------------------- registry
+# ----------------------------------------------------------------------------- built-in scenarios (registered in registry.py)
 
 def _paper(name: str, shifts: list[dict], description: str, **over: Any) -> Callable[[], Scenario]:
     def make() -> Scenario:
@@ -296,7 +296,7 @@ def _paper(name: str, shifts: list[dict], description: str, **over: Any) -> Call
     return make
 
 
-SCENARIOS: dict[str, Callable[[], Scenario]] = {
+BUILTIN_SCENARIOS: dict[str, Callable[[], Scenario]] = {
     "abrupt": _paper("abrupt", [{"at": T_SHIFT, "target": "A", "to": A2, "profile": "step"}],
                      "Paper scenario 1: A switches A1 -> A2 at t=300."),
     "obs-drift": _paper("obs-drift",
@@ -314,12 +314,6 @@ SCENARIOS: dict[str, Callable[[], Scenario]] = {
         constraints={"x_max": [0.95, 3.0], "u_max": 2.0}),
 }
 PAPER_SCENARIOS = ("abrupt", "obs-drift", "gradual")
-
-
-def get_scenario(name: str) -> Scenario:
-    if name not in SCENARIOS:
-        raise ScenarioError("scenario", f"unknown scenario {name!r}; known: {sorted(SCENARIOS)}")
-    return SCENARIOS[name]()
 
 
 def load_scenario_file(path: str) -> Scenario:

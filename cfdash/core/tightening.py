@@ -23,6 +23,8 @@ from statistics import NormalDist
 
 import numpy as np
 
+from .models.base import LatentModel
+
 
 @dataclass(frozen=True)
 class TighteningConfig:
@@ -33,23 +35,20 @@ class TighteningConfig:
     fixed_margin: float = 0.0       # robust MPC: a constant fraction of x_max
     cap: float = 0.9
 
+    joint: bool = True              # split delta over the 2 nx N half-spaces of the plan (Boole)
+
     def __post_init__(self) -> None:
         if not 0.0 < self.delta < 0.5:
             raise ValueError(f"delta must be in (0, 0.5), got {self.delta}")
         if self.surprise_gain < 0 or self.fixed_margin < 0:
-            raise ValueError("surprise_gain and fixed_margin must be >= 0")
+            raise ValueError(f"surprise_gain and fixed_margin must be >= 0, got {self.surprise_gain}, "
+                             f"{self.fixed_margin}")
         if not 0.0 < self.cap < 1.0:
             raise ValueError(f"cap must be in (0, 1), got {self.cap}")
 
-    joint: bool = True              # split delta over the 2 nx N half-spaces of the plan (Boole)
-
-    def quantile_for(self, nx: int, horizon: int = 10) -> float:
+    def quantile_for(self, nx: int, horizon: int) -> float:
         d = self.delta / (2 * nx * horizon) if self.joint else self.delta
         return _quantile(d)
-
-    @property
-    def quantile(self) -> float:
-        return self.quantile_for(2, 10)
 
 
 @lru_cache(maxsize=64)
@@ -65,6 +64,26 @@ def propagate_cov(Sigma0: np.ndarray, As: list[np.ndarray], Qs: list[np.ndarray]
         S = A @ S @ A.T + Q
         out.append(S)
     return out
+
+
+def plan_variances(model: LatentModel, cov0: np.ndarray, trans: list, decs: list, zs: np.ndarray,
+                   us: np.ndarray) -> np.ndarray:
+    """Physical marginal variances (N, nx) along the plan: diag(D_k Sigma_k D_k^T + Rx_k), with
+    Sigma_k propagated from the belief covariance cov0 through the plan's linearisations `trans`
+    (N tuples (A_k, B_k, c_k)) and the model's process covariance at (zs[k], us[k])."""
+    N = len(trans)
+    if model.time_invariant:
+        Q = model.process_cov(zs[0], float(us[0]))
+        covs = propagate_cov(cov0, [trans[0][0]] * N, [Q] * N)
+    else:
+        Qs = [model.process_cov(zs[k], float(us[k])) for k in range(N)]
+        covs = propagate_cov(cov0, [tr[0] for tr in trans], Qs)
+    P = np.array(covs)
+    if model.constant_decoder:
+        D, _, Rx = decs[0]
+        return np.einsum("ij,kjl,il->ki", D, P, D) + np.diag(Rx)
+    Ds = np.array([d[0] for d in decs])
+    return np.einsum("kij,kjl,kil->ki", Ds, P, Ds) + np.array([np.diag(d[2]) for d in decs])
 
 
 def tightening(cfg: TighteningConfig | None, x_max: np.ndarray, phys_vars: np.ndarray,

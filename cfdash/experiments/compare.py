@@ -13,8 +13,8 @@ from typing import Any
 
 import numpy as np
 
-from ..core.loop import run_closed_loop
 from ..core.metrics import METRIC_KEYS
+from ..core.registry import run_closed_loop
 from ..core.scenario import Scenario
 
 

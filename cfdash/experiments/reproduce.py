@@ -29,6 +29,9 @@ from typing import Any
 
 import numpy as np
 
+from ..core.metrics import recovery_threshold
+from ..core.records import StepRecord
+
 log = logging.getLogger("cfdash.reproduce")
 
 TABLE_SCENARIOS = ("abrupt", "obs-drift", "gradual", "abrupt-tight")
@@ -65,33 +68,32 @@ class TraceSink:
         self.cols: dict[str, list[float]] = {k: [] for k in TRACE_FIELDS} if keep else {}
         self.viol: list[tuple[bool, bool, bool]] = []
 
-    def __call__(self, rec: dict) -> None:
-        x, u, b = rec["x"], rec["u"], rec["bounds"]
-        self.viol.append((abs(x[0]) > b["x_max"][0], abs(x[1]) > b["x_max"][1], abs(u) > b["u_max"] + 1e-9))
+    def __call__(self, rec: StepRecord) -> None:
+        x, u, b = rec.x, rec.u, rec.bounds
+        self.viol.append((abs(x[0]) > b.x_max[0], abs(x[1]) > b.x_max[1], abs(u) > b.u_max + 1e-9))
         if self.keep:
             c = self.cols
-            c["x1"].append(x[0]); c["x2"].append(x[1]); c["r"].append(rec["r"]); c["u"].append(u)
-            c["s_raw"].append(rec["surprise"]); c["s_norm"].append(rec["surprise_norm"])
-            c["alpha"].append(rec["alpha"]); c["cfi"].append(rec["cfi"])
-            c["xt1"].append(b["x_tight"][0]); c["xt2"].append(b["x_tight"][1])
+            c["x1"].append(x[0]); c["x2"].append(x[1]); c["r"].append(rec.r); c["u"].append(u)
+            c["s_raw"].append(rec.surprise); c["s_norm"].append(rec.surprise_norm)
+            c["alpha"].append(rec.alpha); c["cfi"].append(rec.cfi)
+            c["xt1"].append(b.x_tight[0]); c["xt2"].append(b.x_tight[1])
 
 
 def run_traced(job: tuple) -> dict:
     """(scenario, controller, model, seed, keep_trace) -> metrics, violation flags (3, steps), trace."""
-    from ..core.loop import ClosedLoop
+    from ..core.registry import make_loop
 
     sc, ctrl, model, seed, keep = job
     sink = TraceSink(keep)
-    loop = ClosedLoop(sc, ctrl, model, seed, [sink], plan_in_record=False)
-    for _ in range(sc.steps):
-        loop.step()
+    loop = make_loop(sc, ctrl, model, seed, [sink], plan_in_record=False)
+    loop.run()
     trace = {k: np.asarray(v, dtype=np.float32) for k, v in sink.cols.items()} if keep else None
     return {"metrics": loop.metrics.compute(), "viol": np.asarray(sink.viol, dtype=bool).T, "trace": trace}
 
 
 def run_recording(job: tuple) -> str | None:
     """(scenario, controller, model, seed, path) -> path written, or None when RerunSink is missing."""
-    from ..core.loop import ClosedLoop
+    from ..core.registry import make_loop
 
     sc, ctrl, model, seed, path = job
     try:
@@ -100,7 +102,7 @@ def run_recording(job: tuple) -> str | None:
         return None
     sink = RerunSink(path, f"{sc.name}-{ctrl}-seed{seed}", sc, ctrl)
     try:
-        loop = ClosedLoop(sc, ctrl, model, seed, [sink])
+        loop = make_loop(sc, ctrl, model, seed, [sink])
         for _ in range(sc.steps):
             loop.step()
     finally:
@@ -194,11 +196,6 @@ def _ci_txt(iv) -> str:
 
 def _claim(cid: str, text: str, scn: str, verdict: str, measured: str, rule: str) -> dict:
     return {"id": cid, "claim": text, "scenario": scn, "verdict": verdict, "measured": measured, "rule": rule}
-
-
-def recovery_threshold(pre: float) -> float:
-    """SPEC section 4's recovery level for a pre-shift RMSE."""
-    return max(1.25 * pre, pre + 0.02)
 
 
 def claims(agg: dict, traces: dict) -> list[dict]:
@@ -483,8 +480,7 @@ def update_readme(readme: str, table: str, meta: dict) -> None:
 
 
 def main(args: argparse.Namespace) -> int:
-    from ..core.controllers import CONTROLLERS
-    from ..core.scenario import get_scenario
+    from ..core.registry import controller_names, get_scenario
     from . import figures
     from .compare import _seeds, parse_seeds
     from .sweep import run_jobs, warm_models
@@ -513,7 +509,7 @@ def main(args: argparse.Namespace) -> int:
         return 0
     warm_models(list(scenarios.values()), [args.model])
     need = figures.traced_runs()
-    ctrls = list(CONTROLLERS)
+    ctrls = controller_names()
     jobs = [(scenarios[s], c, args.model, seed, c in need.get(s, ()))
             for s in TABLE_SCENARIOS for c in ctrls for seed in seeds]
     jobs.sort(key=lambda j: 0 if j[1].startswith("cf") else 1)  # the slowest first: a better-balanced pool

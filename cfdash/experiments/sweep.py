@@ -47,7 +47,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 def run_one(job: tuple) -> dict:
     """(scenario: Scenario, controller, model, seed, steps) -> one flat row (never raises)."""
     scenario, controller, model, seed, steps = job
-    from ..core.loop import run_closed_loop
+    from ..core.registry import run_closed_loop
 
     row: dict[str, Any] = {"scenario": scenario.name, "controller": controller, "model": model, "seed": seed,
                            "steps": steps or scenario.steps}
@@ -143,8 +143,8 @@ def _split(text: str) -> list[str]:
 
 
 def build_jobs(args: argparse.Namespace) -> list[tuple]:
-    from ..core.controllers import CONTROLLERS, MODEL_FAMILIES
-    from ..core.scenario import get_scenario, load_scenario_file
+    from ..core.registry import controller_names, get_scenario, model_names
+    from ..core.scenario import load_scenario_file
     from .compare import parse_seeds
 
     scenarios = [get_scenario(n) for n in _split(args.scenarios)]
@@ -157,12 +157,12 @@ def build_jobs(args: argparse.Namespace) -> list[tuple]:
         raise ValueError(f"--scenarios: scenario names must be unique in a sweep, {dup[0]!r} appears twice")
     ctrls = _split(args.controllers)
     for c in ctrls:
-        if c not in CONTROLLERS:
-            raise ValueError(f"--controllers: unknown controller {c!r}; known: {', '.join(CONTROLLERS)}")
+        if c not in controller_names():
+            raise ValueError(f"--controllers: unknown controller {c!r}; known: {', '.join(controller_names())}")
     models = _split(args.models)
     for m in models:
-        if m not in MODEL_FAMILIES:
-            raise ValueError(f"--models: unknown model family {m!r}; known: {', '.join(MODEL_FAMILIES)}")
+        if m not in model_names():
+            raise ValueError(f"--models: unknown model family {m!r}; known: {', '.join(model_names())}")
     if not ctrls or not models:
         raise ValueError("--controllers/--models: must not be empty")
     try:
@@ -196,7 +196,7 @@ def write_parquet(rows: list[dict], path: str) -> None:
 def warm_models(scenarios: Sequence[Any], models: Sequence[str]) -> None:
     """Build each (base plant, family) model once in this process, so a first-use training (deep model on
     a new plant) happens once with its own progress, not in every worker at once."""
-    from ..core.controllers import default_model_factory
+    from ..core.registry import get_model_family
 
     seen = set()
     for sc in scenarios:
@@ -204,7 +204,7 @@ def warm_models(scenarios: Sequence[Any], models: Sequence[str]) -> None:
             key = (sc.plant_key(), sc.u_max, m)
             if key not in seen:
                 seen.add(key)
-                default_model_factory(sc, m)
+                get_model_family(m).build(sc)
 
 
 def main(args: argparse.Namespace) -> int:

@@ -42,6 +42,8 @@ import rerun.blueprint as rrb
 
 from cfdash.core.scenario import Scenario
 
+from ..core.records import TIMING_FIELDS, StepRecord
+
 APP_ID = "cfdash"
 TIMELINE = "step"
 
@@ -58,7 +60,6 @@ _SERIES: dict[str, tuple[str, list[str]]] = {
     "qp": ("/timeseries/qp/values", ["QP iterations", "QP solved", "fallback", "violation"]),
     "timing": ("/timeseries/qp/timing_us", ["filter us", "adapt us", "qp build us", "qp solve us", "total us"]),
 }
-_TIMING_KEYS = ("filter_us", "adapt_us", "qp_build_us", "qp_solve_us", "total_us")
 _COLORS = [(31, 119, 180), (255, 127, 14), (44, 160, 44), (214, 39, 40), (148, 103, 189)]
 
 
@@ -71,30 +72,14 @@ for _k, _w in _WIDTH.items():
 N_COLS = _o
 
 
-def _f(v: Any) -> float:
-    try:
-        return float(v)
-    except (TypeError, ValueError):
-        return math.nan
-
-
-def _pair(v: Any) -> list[float]:
-    if v is None:
-        return [math.nan, math.nan]
-    return [_f(v[0]), _f(v[1])]
-
-
-def _row(rec: dict) -> list[float]:
+def _row(rec: StepRecord) -> list[float]:
     """One step record as the flat float row of the series, in `_SERIES` order."""
-    b = rec.get("bounds") or {}
-    um = _f(b.get("u_max"))
-    tm = rec.get("timing") or {}
-    g = rec.get
-    return [*_pair(rec["x"]), _f(g("r")), *_pair(g("x_hat")), _f(g("u")), um, -um,
-            _f(g("surprise")), _f(g("surprise_norm")), _f(g("surprise_smoothed")), _f(g("alpha")), _f(g("eta")),
-            _f(g("cfi")), _f(g("drift")), *_pair(g("beta")), *_pair(b.get("x_tight")),
-            _f(g("qp_iters")), 1.0 if g("qp_status") == "solved" else 0.0, 1.0 if g("fallback") else 0.0,
-            1.0 if g("violation") else 0.0, *(_f(tm.get(k)) for k in _TIMING_KEYS)]
+    b, tm = rec.bounds, rec.timing
+    return [rec.x[0], rec.x[1], rec.r, rec.x_hat[0], rec.x_hat[1], rec.u, b.u_max, -b.u_max,
+            rec.surprise, rec.surprise_norm, rec.surprise_smoothed, rec.alpha, rec.eta,
+            rec.cfi, rec.drift, rec.beta[0], rec.beta[1], b.x_tight[0], b.x_tight[1],
+            float(rec.qp_iters), 1.0 if rec.qp_status == "solved" else 0.0, 1.0 if rec.fallback else 0.0,
+            1.0 if rec.violation else 0.0, *(getattr(tm, k) for k in TIMING_FIELDS)]
 
 
 def _box(xm: np.ndarray) -> np.ndarray:
@@ -188,21 +173,18 @@ class RerunSink:
             f"scenario = {json.dumps(sc.to_dict())}", level=rr.TextLogLevel.INFO), static=True)
 
     # ------------------------------------------------------------------ per step
-    def __call__(self, record: dict) -> None:
+    def __call__(self, record: StepRecord) -> None:
         with self._lock:
             if self._closed:
                 return
             if self._n == len(self._steps):
                 self._grow()
             i = self._n
-            self._steps[i] = int(record["t"])
+            self._steps[i] = record.t
             row = _row(record)
             self._vals[i] = row
-            b = record.get("bounds") or {}
-            xt = b.get("x_tight", b.get("x_max"))
-            self._tight[i] = _box(np.asarray(xt if xt is not None else (math.nan, math.nan), dtype=float))
-            plan = record.get("plan")
-            xp = plan.get("x") if plan else None
+            self._tight[i] = _box(np.asarray(record.bounds.x_tight, dtype=float))
+            xp = record.plan.x if record.plan is not None else None
             if self._plans is None:
                 self._plans = np.empty((len(self._steps), (len(xp) if xp else 0) + 1, 2), dtype=np.float32)
             P = self._plans[i]

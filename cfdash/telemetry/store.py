@@ -12,8 +12,6 @@ and the SSE stream send. One writer thread calls `append`; any thread may call `
 
 from __future__ import annotations
 
-import json
-import math
 import os
 import threading
 import time
@@ -21,37 +19,13 @@ from array import array
 from collections import deque
 from typing import Any
 
-
-def _finite(v: Any) -> Any:
-    if isinstance(v, float):
-        return v if math.isfinite(v) else None
-    if isinstance(v, dict):
-        return {k: _finite(x) for k, x in v.items()}
-    if isinstance(v, (list, tuple)):
-        return [_finite(x) for x in v]
-    return v
+from ..core.records import StepRecord, encode_record
 
 
-def _encode_json(record: Any) -> bytes:
-    try:
-        return json.dumps(record, separators=(",", ":"), allow_nan=False).encode()
-    except ValueError:
-        return json.dumps(_finite(record), separators=(",", ":"), allow_nan=False).encode()
-
-
-try:   # msgspec (a viser dependency) encodes a step record ~25x faster than json, NaN/inf -> null
-    import msgspec
-
-    _enc = msgspec.json.Encoder()
-
-    def encode_bytes(record: Any) -> bytes:
-        """Strict, compact JSON as bytes; NaN and inf (which JSON cannot carry) become null."""
-        try:
-            return _enc.encode(record)
-        except (TypeError, msgspec.EncodeError):   # e.g. a numpy scalar slipped in: the slow path
-            return _encode_json(record)
-except ImportError:  # pragma: no cover
-    encode_bytes = _encode_json
+def encode_bytes(record: Any) -> bytes:
+    """Strict, compact JSON as bytes (msgspec; a `StepRecord` or plain JSON-able objects, numpy
+    scalars included); NaN and inf (which JSON cannot carry) become null."""
+    return encode_record(record)
 
 
 def encode(record: Any) -> str:
@@ -76,7 +50,7 @@ class TelemetryStore:
         self.path = path
         self.index_every = index_every
         self.flush_sec = flush_sec
-        self._f: Any = open(path, "wb")  # noqa: SIM115 - lives as long as the run
+        self._f: Any = open(path, "wb")  # lives as long as the run
         self._ring: deque[str] = deque(maxlen=ring)
         self._index = array("q")
         self._count = 0
@@ -114,7 +88,7 @@ class TelemetryStore:
     def __len__(self) -> int:
         return self._count
 
-    def append(self, record: dict) -> str:
+    def append(self, record: StepRecord | dict) -> str:
         """Encode, keep in the ring, write to the file; returns the encoded JSON (no newline)."""
         data = encode_bytes(record)
         line = data.decode()

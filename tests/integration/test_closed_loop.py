@@ -10,8 +10,8 @@ import pytest
 
 from cfdash.core import get_scenario, run_closed_loop
 from cfdash.core.adaptation import AdaptConfig
-from cfdash.core.loop import ClosedLoop
 from cfdash.core.metrics import METRIC_KEYS
+from cfdash.core.registry import make_loop
 
 GOLDEN = Path(__file__).with_name("golden_runs.json")
 
@@ -21,7 +21,7 @@ def _records(scenario, controller, seed=0, steps=None):
     if steps:
         sc = sc.with_steps(steps)
     recs = []
-    run = ClosedLoop(sc, controller, "linear", seed, sinks=[recs.append])
+    run = make_loop(sc, controller, "linear", seed, sinks=[recs.append])
     for _ in range(sc.steps):
         run.step()
     return recs, run.metrics.compute()
@@ -34,27 +34,27 @@ def abrupt_cf():
 
 def test_cfi_is_bounded_at_every_step_and_bursts_at_the_shift(abrupt_cf):
     recs, m = abrupt_cf
-    cfi = np.array([r["cfi"] for r in recs])
-    eta = np.array([r["eta"] for r in recs])
+    cfi = np.array([r.cfi for r in recs])
+    eta = np.array([r.eta for r in recs])
     assert cfi.max() <= 1.0 + 1e-12 and m["cfi_max"] <= 1.0 + 1e-12
     assert np.all(eta <= AdaptConfig().eta_max + 1e-15) and np.all(eta[1:] > 0)
     assert cfi[:300].mean() < 0.05           # quiet regime: the model is left alone
     assert cfi[300:400].max() > 0.5 > cfi[:300].max()  # the shift makes it re-learn, in a burst
-    drift = np.array([r["drift"] for r in recs])
+    drift = np.array([r.drift for r in recs])
     np.testing.assert_allclose(drift, cfi * AdaptConfig().epsilon, rtol=1e-9, atol=1e-15)
 
 
 def test_shift_raises_surprise(abrupt_cf):
     recs, _ = abrupt_cf
-    s = np.array([r["surprise"] for r in recs])
-    sn = np.array([r["surprise_norm"] for r in recs])
+    s = np.array([r.surprise for r in recs])
+    sn = np.array([r.surprise_norm for r in recs])
     assert np.all(sn >= 0)
     assert s[300:320].max() > s[:300].max() + 5
 
 
 def test_without_rate_limit_cfi_exceeds_one_after_a_shift():
     recs, m = _records("abrupt", "cf-no-ratelimit", seed=1, steps=500)
-    cfi = np.array([r["cfi"] for r in recs])
+    cfi = np.array([r.cfi for r in recs])
     assert cfi[:300].max() <= 1.0
     assert cfi[300:].max() > 1.0 and m["cfi_max"] > 1.0
 
@@ -62,11 +62,11 @@ def test_without_rate_limit_cfi_exceeds_one_after_a_shift():
 def test_theorem1_bound_holds_on_a_recorded_run():
     """alpha_t <= eta / (1 + S_t) and ||theta[t+1] - theta[t]|| <= eta_max * max ||Delta_t|| (Theorem 1)."""
     recs, _ = _records("abrupt", "cf-theorem1", seed=2, steps=500)
-    a = np.array([r["alpha"] for r in recs])
-    eta = np.array([r["eta"] for r in recs])
-    sn = np.array([r["surprise_norm"] for r in recs])
-    drift = np.array([r["drift"] for r in recs])
-    dn = np.array([r["delta_norm"] for r in recs])
+    a = np.array([r.alpha for r in recs])
+    eta = np.array([r.eta for r in recs])
+    sn = np.array([r.surprise_norm for r in recs])
+    drift = np.array([r.drift for r in recs])
+    dn = np.array([r.delta_norm for r in recs])
     adapting = eta > 0
     assert adapting.sum() > 400
     assert np.all(a[adapting] <= eta[adapting] / (1 + sn[adapting]) + 1e-15)
@@ -84,12 +84,13 @@ def test_fixed_models_do_not_adapt_and_oracle_tracks():
 
 def test_records_carry_the_spec_fields(abrupt_cf):
     r = abrupt_cf[0][10]
+    d = r.to_dict()
     for k in ("t", "x", "y", "r", "u", "z_mean", "z_cov", "x_hat", "surprise", "surprise_norm", "alpha", "cfi",
               "drift", "beta", "bounds", "violation", "qp_status", "qp_iters", "plan", "timing"):
-        assert k in r, k
-    assert set(r["timing"]) == {"filter_us", "adapt_us", "qp_build_us", "qp_solve_us", "total_us"}
-    assert len(r["plan"]["x"]) == 10 and len(r["plan"]["u"]) == 10
-    json.dumps(r)  # JSON-able as is
+        assert k in d, k
+    assert set(r.to_dict()["timing"]) == {"filter_us", "adapt_us", "qp_build_us", "qp_solve_us", "total_us"}
+    assert r.plan is not None and len(r.plan.x) == 10 and len(r.plan.u) == 10
+    assert json.loads(r.to_json()) == d and type(r).from_json(r.to_json()) == r   # JSON round trip
 
 
 def test_safety_active_scenario_needs_tightening():
@@ -113,8 +114,9 @@ def test_golden_short_closed_loops():
     """Fixed seeds, 420 steps: the metrics must not move. Regenerate with CFDASH_UPDATE_GOLDEN=1
     after an intended change of the method, and say why in the commit."""
     got = _golden_runs()
-    if os.environ.get("CFDASH_UPDATE_GOLDEN") == "1" or not GOLDEN.exists():
+    if os.environ.get("CFDASH_UPDATE_GOLDEN") == "1":
         GOLDEN.write_text(json.dumps(got, indent=1, sort_keys=True))
+    assert GOLDEN.exists(), f"{GOLDEN} is missing: regenerate it with CFDASH_UPDATE_GOLDEN=1 on purpose"
     want = json.loads(GOLDEN.read_text())
     assert set(want) == set(got)
     for key, wm in want.items():

@@ -3,7 +3,7 @@
 import numpy as np
 
 from cfdash.core.metrics import compute_metrics
-from cfdash.core.scenario import get_scenario
+from cfdash.core.registry import get_scenario
 
 
 def _cols(n, e1, x2=None, u=None):

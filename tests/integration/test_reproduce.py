@@ -9,9 +9,7 @@ import sys
 import numpy as np
 import pytest
 
-from cfdash.core.controllers import CONTROLLERS
-from cfdash.core.loop import run_closed_loop
-from cfdash.core.scenario import get_scenario
+from cfdash.core.registry import controller_names, get_scenario, run_closed_loop
 from cfdash.experiments.figures import FIGURES, load_traces
 from cfdash.experiments.reproduce import TABLE_SCENARIOS, shorten
 from cfdash.experiments.sweep import metric_columns
@@ -49,7 +47,7 @@ def test_results_json_has_every_controller_and_scenario_with_cis(out):
     res = json.loads((out / "results.json").read_text())
     assert set(res["scenarios"]) == set(TABLE_SCENARIOS)
     for scn, e in res["scenarios"].items():
-        assert set(e["controllers"]) == set(CONTROLLERS)
+        assert set(e["controllers"]) == set(controller_names())
         for c, v in e["controllers"].items():
             assert set(v["metrics"]) == set(metric_columns())
             m = v["metrics"]["rmse_x1_pre"]

@@ -8,7 +8,8 @@ import numpy as np
 import pytest
 from scipy import stats
 
-from cfdash.experiments.reproduce import claims, recovery_threshold
+from cfdash.core.metrics import recovery_threshold
+from cfdash.experiments.reproduce import claims
 from cfdash.experiments.stats import clopper_pearson, mean_ci, paired_diff_ci
 from cfdash.experiments.sweep import metric_columns
 

@@ -9,7 +9,7 @@ import sys
 import pyarrow.parquet as pq
 import pytest
 
-from cfdash.core.loop import run_closed_loop
+from cfdash.core.registry import run_closed_loop
 from cfdash.core.scenario import A1, B0, C0, load_scenario_file
 from cfdash.experiments.sweep import TIMING_KEYS, metric_columns, run_jobs, run_one
 
@@ -79,7 +79,7 @@ def test_rows_equal_direct_runs(local, case_file):
 
 
 def test_in_process_and_pool_agree(local):
-    from cfdash.core.scenario import get_scenario
+    from cfdash.core.registry import get_scenario
 
     jobs = [(get_scenario("abrupt"), c, "linear", s, STEPS) for c in ("cf", "nominal") for s in (0, 1)]
     serial = run_jobs(run_one, jobs, workers=1, progress=False)
@@ -89,7 +89,7 @@ def test_in_process_and_pool_agree(local):
 
 def test_ray_backend_gives_identical_metrics(local, tmp_path, case_file):
     ray = pytest.importorskip("ray", reason="ray is not installed (optional extra cfdash[ray])")
-    from cfdash.core.scenario import get_scenario
+    from cfdash.core.registry import get_scenario
 
     # a local Ray instance started by the test; the backend uses it since Ray is initialised
     ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
@@ -134,7 +134,7 @@ def test_bad_input_exits_2_naming_the_field(tmp_path):
 
 
 def test_a_failing_run_is_a_row_with_its_error():
-    from cfdash.core.scenario import get_scenario
+    from cfdash.core.registry import get_scenario
 
     row = run_one((get_scenario("abrupt"), "no-such-controller", "linear", 0, 20))
     assert row["error"].startswith("ValueError") and row["rmse_x1_pre"] is None

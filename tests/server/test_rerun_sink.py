@@ -8,8 +8,8 @@ import sys
 
 from srv_rrd_read import entity_steps, scalars_by_step, text_logs
 
-from cfdash.core.loop import ClosedLoop
-from cfdash.core.scenario import get_scenario, parse_shift
+from cfdash.core.registry import get_scenario, make_loop
+from cfdash.core.scenario import parse_shift
 from cfdash.telemetry.rerun_sink import RerunSink
 
 A1 = [[0.97, 0.08], [-0.12, 0.96]]
@@ -25,7 +25,7 @@ def test_recording_round_trips_every_step_and_the_shift(tmp_path):
     sink = RerunSink(path, "test-run", sc, "cf")
     sink.flush_every = 17     # several column batches, one partial at the end
     recs: list[dict] = []
-    loop = ClosedLoop(sc, "cf", "linear", 0, sinks=[recs.append, sink])
+    loop = make_loop(sc, "cf", "linear", 0, sinks=[recs.append, sink])
     for _ in range(80):
         loop.step()
     at = loop.inject(parse_shift({"target": "A", "to": A1}, "", default_at=0))
@@ -38,15 +38,15 @@ def test_recording_round_trips_every_step_and_the_shift(tmp_path):
     xs = scalars_by_step(path, "/timeseries/state/x")
     assert sorted(xs) == list(range(150))
     for r in recs:
-        assert xs[r["t"]] == r["x"]            # exact float64 round trip
+        assert xs[r.t] == r.x            # exact float64 round trip
     us = scalars_by_step(path, "/timeseries/input/u")
-    assert [us[r["t"]][0] for r in recs] == [r["u"] for r in recs]
+    assert [us[r.t][0] for r in recs] == [r.u for r in recs]
     cfi = scalars_by_step(path, "/timeseries/cfi/values")
-    assert [cfi[r["t"]][0] for r in recs] == [r["cfi"] for r in recs]
+    assert [cfi[r.t][0] for r in recs] == [r.cfi for r in recs]
     tight = scalars_by_step(path, "/timeseries/tightening/values")
-    assert all(tight[r["t"]] == r["beta"] + r["bounds"]["x_tight"] for r in recs)
+    assert all(tight[r.t] == r.beta + r.bounds.x_tight for r in recs)
     sur = scalars_by_step(path, "/timeseries/surprise/values")
-    assert all(sur[r["t"]] == [r["surprise"], r["surprise_norm"], r["surprise_smoothed"], r["alpha"], r["eta"]]
+    assert all(sur[r.t] == [r.surprise, r.surprise_norm, r.surprise_smoothed, r.alpha, r.eta]
                for r in recs)
     steps = entity_steps(path)
     for ent in ("/phase/state", "/phase/plan", "/phase/tight_box", "/timeseries/tightening/values"):

@@ -7,7 +7,8 @@ import numpy as np
 import pytest
 
 from cfdash.core.plant import Plant, ShiftSchedule
-from cfdash.core.scenario import SCENARIOS, ScenarioError, get_scenario, parse_scenario, parse_shift
+from cfdash.core.registry import get_scenario, scenario_names
+from cfdash.core.scenario import ScenarioError, parse_scenario, parse_shift
 
 GOOD = {"name": "t", "steps": 400,
         "plant": {"A": [[0.97, 0.08], [-0.12, 0.96]], "B": [[0.05], [0.10]], "C": [[1, 0], [0, 1]]},
@@ -100,7 +101,7 @@ def test_paper_scenarios_follow_the_spec():
     A1, A2 = np.array([[0.97, 0.08], [-0.12, 0.96]]), np.array([[0.90, 0.24], [-0.18, 0.91]])
     np.testing.assert_allclose(gr.matrices(360)[0], A1 + k * (A2 - A1))
     assert get_scenario("nominal").shift_time == 300  # steps // 3
-    assert {"abrupt", "obs-drift", "gradual", "nominal", "abrupt-tight"} <= set(SCENARIOS)
+    assert {"abrupt", "obs-drift", "gradual", "nominal", "abrupt-tight"} <= set(scenario_names())
     # the safety-active scenario: the reference asks for more than the box allows
     t = get_scenario("abrupt-tight")
     assert t.reference.amplitude > t.x_max[0]

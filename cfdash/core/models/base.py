@@ -7,7 +7,8 @@ A model gives, around a point, the affine pieces the filter and the BMPC need:
     x[t]   ~ N(g(z), Rx),           g(z)    ~= D z + e              (decoder to physical space)
 
 Adaptive models expose a flat parameter vector theta and the gradient of the one-step predictive
-log-likelihood log p_theta(o[t+1] | z_t, u_t) with the belief (z_t, P_t) held fixed.
+log-likelihood log p_theta(o[t+1] | z_t, u_t) with the belief (z_t, P_t) held fixed; optional features
+are declared on the interface (see `LatentModel`).
 """
 
 from __future__ import annotations
@@ -15,8 +16,11 @@ from __future__ import annotations
 import math
 from abc import ABC, abstractmethod
 from dataclasses import dataclass
+from typing import TypeVar
 
 import numpy as np
+
+AdaptConfigLike = TypeVar("AdaptConfigLike")
 
 LOG2PI = float(np.log(2.0 * np.pi))
 
@@ -53,13 +57,32 @@ class GradInfo:
 
 
 class LatentModel(ABC):
-    """A latent state-space model the filter, the surprise and the BMPC can use."""
+    """A latent state-space model the filter, the surprise and the BMPC can use.
+
+    Declared features (class attributes; the controller reads these, never probes with hasattr):
+        adaptive          theta can be read and set (get_params / set_params / pred_loglik_grad)
+        time_invariant    the transition's linearisation (A, B, c) and Q are the same everywhere, so
+                          `transitions_along` may return one tuple N times (the linear family)
+        constant_decoder  the decoder (D, e, Rx) does not depend on z
+        has_sensitivities / has_structure   true when the model implements `sensitivities` /
+                          `structural_matrices` (the recursive gradient / the structural bank)
+    """
 
     family: str = "abstract"
     nz: int = 2
     ny: int = 2
     nx: int = 2
     adaptive: bool = False
+    time_invariant: bool = False
+    constant_decoder: bool = False
+
+    @property
+    def has_sensitivities(self) -> bool:
+        return type(self).sensitivities is not LatentModel.sensitivities
+
+    @property
+    def has_structure(self) -> bool:
+        return type(self).structural_matrices is not LatentModel.structural_matrices
 
     @abstractmethod
     def transition(self, z: np.ndarray, u: float, t: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -105,6 +128,20 @@ class LatentModel(ABC):
     def pred_loglik_grad(self, belief: Belief, u: float, y: np.ndarray, t: int, full: bool = True) -> GradInfo:
         """`full=False` lets a model skip the covariance part of the gradient (Fisher scoring)."""
         raise NotImplementedError
+
+    def sensitivities(self, belief: Belief, u: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray,
+                                                                np.ndarray]:
+        """(z_pred, d z_pred/d theta at fixed belief, d(C z)/d theta at fixed z, A, C) for the recursive
+        prediction-error gradient (`adaptation.adapt_step`)."""
+        raise NotImplementedError
+
+    def structural_matrices(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(A, B, C) of the model in output-space terms, for the structural bank."""
+        raise NotImplementedError
+
+    def adapt_config(self, base: AdaptConfigLike) -> AdaptConfigLike:
+        """A family may rescale the shared adaptation settings for its own theta (default: unchanged)."""
+        return base
 
     def clone(self) -> LatentModel:
         import copy

@@ -21,6 +21,7 @@ from .base import Belief, GradInfo, LatentModel, gauss_logpdf, inv_sym
 class LinearModel(LatentModel):
     family = "linear"
     adaptive = True
+    time_invariant = True
     constant_decoder = True
 
     def __init__(self, A: np.ndarray, B: np.ndarray, C: np.ndarray, Q: np.ndarray, R: np.ndarray):
