@@ -15,20 +15,19 @@ from functools import partial
 
 import numpy as np
 
-from cfdash.core.loop import ClosedLoop
-from cfdash.core.models.deep import pretrained_deep
-from cfdash.core.scenario import get_scenario
+from cfdash.core.registry import get_scenario, make_loop
 from cfdash.experiments.compare import parse_seeds
+from cfdash.training.cache import pretrained_deep
 
 
-def factory(scenario, family, adapt="skip"):
+def factory(scenario, adapt="skip"):
     return pretrained_deep(scenario, adapt=adapt)
 
 
 def one(job):
     scen, ctrl, adapt, seed = job
     sc = get_scenario(scen)
-    loop = ClosedLoop(sc, ctrl, "deep", seed, plan_in_record=False, model_factory=partial(factory, adapt=adapt))
+    loop = make_loop(sc, ctrl, "deep", seed, plan_in_record=False, model_factory=partial(factory, adapt=adapt))
     ad = [loop.step()["timing"]["adapt_us"] for _ in range(sc.steps)]
     m = loop.metrics.compute()
     return job, m["rmse_x1_pre"], m["rmse_x1_post"], m["cfi_max"], m["violations"], float(np.median(ad))

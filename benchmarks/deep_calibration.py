@@ -16,15 +16,16 @@ import argparse
 
 import numpy as np
 
-from cfdash.core.loop import ClosedLoop
-from cfdash.core.models.deep import one_step_calibration, pretrained_deep, simulate_exciting
 from cfdash.core.models.linear import pretrained_linear
-from cfdash.core.scenario import get_scenario
+from cfdash.core.registry import get_scenario, make_loop
+from cfdash.training.cache import pretrained_deep
+from cfdash.training.calibration import one_step_calibration
+from cfdash.training.svi import simulate_exciting
 
 
 def closed_loop_data(seed: int, steps: int):
     sc = get_scenario("nominal").with_steps(steps + 1)
-    loop = ClosedLoop(sc, "nominal", "linear", seed, plan_in_record=False)
+    loop = make_loop(sc, "nominal", "linear", seed, plan_in_record=False)
     xs, ys, us = [], [], []
     for _ in range(steps + 1):
         r = loop.step()

@@ -9,9 +9,10 @@ import sys
 import numpy as np
 import pytest
 
-from cfdash.core.loop import ClosedLoop, run_closed_loop
-from cfdash.core.models import deep
+from cfdash.core.models.deep_checkpoint import model_from_checkpoint
+from cfdash.core.registry import make_loop, run_closed_loop
 from cfdash.core.scenario import parse_scenario
+from cfdash.training.cache import pretrained_deep
 
 A1 = [[0.97, 0.08], [-0.12, 0.96]]
 A2 = [[0.90, 0.24], [-0.18, 0.91]]
@@ -53,13 +54,13 @@ def test_cf_deep_adapts_within_the_rate_limit_and_beats_nominal(runs):
 
 def test_deep_loop_is_deterministic_and_records_are_complete():
     sc = golden_scenario().with_steps(80)
-    a, b = ClosedLoop(sc, "cf", "deep", seed=4), ClosedLoop(sc, "cf", "deep", seed=4)
+    a, b = make_loop(sc, "cf", "deep", seed=4), make_loop(sc, "cf", "deep", seed=4)
     for _ in range(80):
         ra, rb = a.step(), b.step()
-        assert ra["u"] == rb["u"] and ra["z_mean"] == rb["z_mean"] and ra["cfi"] == rb["cfi"]
-    assert len(ra["z_mean"]) == deep.pretrained_deep(sc).nz
-    assert np.array(ra["plan"]["x"]).shape == (10, 2)
-    assert set(ra["timing"]) >= {"filter_us", "adapt_us", "qp_build_us", "qp_solve_us", "total_us"}
+        assert ra.u == rb.u and ra.z_mean == rb.z_mean and ra.cfi == rb.cfi
+    assert len(ra.z_mean) == pretrained_deep(sc).nz
+    assert ra.plan is not None and np.array(ra.plan.x).shape == (10, 2)
+    assert set(ra.to_dict()["timing"]) >= {"filter_us", "adapt_us", "qp_build_us", "qp_solve_us", "total_us"}
 
 
 def test_cli_run_model_deep_prints_one_json_object():
@@ -78,7 +79,7 @@ def test_cli_train_writes_a_loadable_checkpoint(tmp_path):
     d = json.loads(out.stdout)
     assert d["train"]["seed"] == 3 and d["train"]["epochs"] == 1
     assert 0.0 < d["calibration"]["deep"]["coverage_95"] <= 1.0
-    m = deep.model_from_checkpoint(ck)
+    m = model_from_checkpoint(ck)
     assert np.isfinite(m.transition(np.zeros(2), 0.1, 0)[0]).all()
     bad = subprocess.run([sys.executable, "-m", "cfdash.cli", "train", "--out", str(ck), "--epochs", "0"],
                          capture_output=True, text=True, timeout=120)

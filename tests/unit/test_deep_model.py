@@ -10,21 +10,26 @@ import pytest
 
 from cfdash.core.models import deep
 from cfdash.core.models.base import Belief, gauss_logpdf, predict
-from cfdash.core.scenario import get_scenario, parse_scenario
+from cfdash.core.models.deep_checkpoint import ASSET, load_checkpoint, model_from_checkpoint, plant_key, save_checkpoint
+from cfdash.core.registry import get_scenario
+from cfdash.core.scenario import parse_scenario
+from cfdash.training import cache
+from cfdash.training.calibration import one_step_calibration
+from cfdash.training.svi import TrainConfig, simulate_exciting, train_deep
 
-TINY = deep.TrainConfig(epochs=4, n_traj=1, traj_steps=800, window=16, stride=8, batch=16, hidden=16,
-                        noise_iters=50, encoder_epochs=2)
+TINY = TrainConfig(epochs=4, n_traj=1, traj_steps=800, window=16, stride=8, batch=16, hidden=16,
+                   noise_iters=50, encoder_epochs=2)
 
 
 @pytest.fixture(scope="module")
 def shipped() -> deep.DeepModel:
-    return deep.model_from_checkpoint(deep.ASSET)
+    return model_from_checkpoint(ASSET)
 
 
 @pytest.fixture(scope="module")
 def tiny_trained():
     hist: list = []
-    params, meta = deep.train_deep(get_scenario("nominal"), TINY, progress=False, history=hist)
+    params, meta = train_deep(get_scenario("nominal"), TINY, progress=False, history=hist)
     return params, meta, hist
 
 
@@ -53,24 +58,24 @@ def test_noise_stage_moves_the_split_towards_the_plant(tiny_trained):
 
 def test_training_is_deterministic_for_a_seed(tiny_trained):
     params, _, _ = tiny_trained
-    again, _ = deep.train_deep(get_scenario("nominal"), TINY, progress=False)
+    again, _ = train_deep(get_scenario("nominal"), TINY, progress=False)
     for k in params:
         np.testing.assert_array_equal(params[k], again[k])
 
 
 def test_train_config_refuses_bad_values():
     with pytest.raises(ValueError, match="window"):
-        deep.TrainConfig(window=1)
+        TrainConfig(window=1)
     with pytest.raises(ValueError, match="u_frac"):
-        deep.TrainConfig(u_frac=0.0)
+        TrainConfig(u_frac=0.0)
 
 
 # ---------------------------------------------------------------------------------- checkpoints
 def test_checkpoint_round_trips(tmp_path, tiny_trained):
     params, meta, _ = tiny_trained
     path = tmp_path / "ck.npz"
-    deep.save_checkpoint(path, params, meta)
-    p2, m2 = deep.load_checkpoint(path)
+    save_checkpoint(path, params, meta)
+    p2, m2 = load_checkpoint(path)
     assert set(p2) == set(params)
     for k in params:
         np.testing.assert_array_equal(p2[k], params[k])
@@ -85,17 +90,17 @@ def test_load_refuses_foreign_files(tmp_path):
     bad = tmp_path / "bad.npz"
     np.savez(bad, __meta__=np.array(json.dumps({"format": "other"})))
     with pytest.raises(ValueError, match="not a"):
-        deep.load_checkpoint(bad)
+        load_checkpoint(bad)
 
 
 def test_shipped_checkpoint_is_small_and_for_the_default_plant(shipped):
-    assert deep.ASSET.stat().st_size < 1_000_000
-    assert np.allclose(shipped.meta["plant_key"], deep.plant_key(get_scenario("abrupt")))
+    assert ASSET.stat().st_size < 1_000_000
+    assert np.allclose(shipped.meta["plant_key"], plant_key(get_scenario("abrupt")))
 
 
 def test_pretrained_deep_gives_independent_copies():
-    a = deep.pretrained_deep(get_scenario("abrupt"))
-    b = deep.pretrained_deep(get_scenario("obs-drift"))
+    a = cache.pretrained_deep(get_scenario("abrupt"))
+    b = cache.pretrained_deep(get_scenario("obs-drift"))
     th = a.get_params()
     a.set_params(th + 0.1)
     np.testing.assert_array_equal(b.get_params(), th)
@@ -103,21 +108,21 @@ def test_pretrained_deep_gives_independent_copies():
 
 def test_other_base_plant_is_trained_once_and_cached(tmp_path, monkeypatch):
     monkeypatch.setenv("CFDASH_CACHE", str(tmp_path))
-    monkeypatch.setattr(deep, "DEFAULT_TRAIN", TINY)
-    deep._load_for.cache_clear()
+    monkeypatch.setattr(cache, "DEFAULT_TRAIN", TINY)
+    cache._load_for.cache_clear()
     d = get_scenario("nominal").to_dict()
     d["plant"]["A"] = [[0.95, 0.1], [-0.1, 0.95]]
     sc = parse_scenario(d)
-    m = deep.pretrained_deep(sc)
+    m = cache.pretrained_deep(sc)
     files = list(tmp_path.glob("deep-*.npz"))
     assert len(files) == 1
-    assert np.allclose(m.meta["plant_key"], deep.plant_key(sc))
+    assert np.allclose(m.meta["plant_key"], plant_key(sc))
     # a second process-level load reads the cache instead of training
-    deep._load_for.cache_clear()
-    monkeypatch.setattr(deep, "train_deep", lambda *a, **k: (_ for _ in ()).throw(AssertionError("retrained")))
-    m2 = deep.pretrained_deep(sc)
+    cache._load_for.cache_clear()
+    monkeypatch.setattr(cache, "train_deep", lambda *a, **k: (_ for _ in ()).throw(AssertionError("retrained")))
+    m2 = cache.pretrained_deep(sc)
     np.testing.assert_array_equal(m2.get_params(), m.get_params())
-    deep._load_for.cache_clear()
+    cache._load_for.cache_clear()
 
 
 # ------------------------------------------------------------------------ exact local models
@@ -166,7 +171,7 @@ def test_batched_horizon_matches_pointwise(shipped):
 
 @pytest.mark.parametrize("adapt", ["skip", "head"])
 def test_online_gradient_matches_finite_differences(adapt):
-    m = deep.model_from_checkpoint(deep.ASSET, adapt=adapt)
+    m = model_from_checkpoint(ASSET, adapt=adapt)
     b, u, y = _belief(), 0.6, np.array([0.55, -0.05])
     gi = m.pred_loglik_grad(b, u, y, 0)
     th = m.get_params()
@@ -242,43 +247,51 @@ def test_predictive_moments_match_monte_carlo_of_the_generative_model(shipped):
 
 def test_one_step_calibration_on_held_out_nominal_data(shipped):
     sc = get_scenario("nominal")
-    held = deep.simulate_exciting(sc, 1500, seed=424242, u_frac=0.9)
-    cal = deep.one_step_calibration(shipped, held.x, held.y, held.u)
+    held = simulate_exciting(sc, 1500, seed=424242, u_frac=0.9)
+    cal = one_step_calibration(shipped, held.x, held.y, held.u)
     assert 0.90 <= cal["coverage_95"] <= 0.99
     assert 0.90 <= cal["coverage_95_joint"] <= 0.99
     assert cal["rmse"] < 0.04 and cal["x_rmse"] < 0.03
 
 
-def test_sensitivity_mode_tracks_the_filter_derivative_better_than_a_fixed_belief():
-    """With sensitivity=True, jac is d o_mean / d theta through the filter recursion (the belief mean
-    depends on theta). Reference: finite differences of a whole EKF run at theta +- h."""
+def test_sensitivities_carried_through_the_filter_track_its_derivative():
+    """The partials of `sensitivities`, composed by the recursive-prediction-error recursion the core
+    Adapter runs (AdaptConfig.recursive: psi' = (I - K C)(dzp + A psi) - K dCz), give d o_mean / d theta
+    through the whole filter, far better than the fixed-belief partials alone. Reference: finite
+    differences of a whole EKF run at theta +- h."""
     from cfdash.core.models.base import update
 
     sc = get_scenario("nominal")
-    data = deep.simulate_exciting(sc, 40, seed=99, u_frac=0.9)
-    m0 = deep.model_from_checkpoint(deep.ASSET)
-    th = m0.get_params()
+    data = simulate_exciting(sc, 40, seed=99, u_frac=0.9)
+    m = model_from_checkpoint(ASSET)
+    th = m.get_params()
 
-    def run(model, theta, record=False):
-        model.set_params(theta)
+    def run(theta, record=False):
+        m.set_params(theta)
         b = Belief(np.array([0.0, 0.0]), 1e-4 * np.eye(2))
-        jac = None
+        psi = np.zeros((2, len(theta)))
+        jac = jac_fixed = None
         for t in range(40):
+            u = float(data.u[t])
+            pr = predict(m, b, u, t)
             if record:
-                jac = model.pred_loglik_grad(b, float(data.u[t]), data.y[t + 1], t).jac
-            pr = predict(model, b, float(data.u[t]), t)
+                _, dzp, dCz, A, C = m.sensitivities(b, u)
+                np.testing.assert_allclose(C, pr.C, atol=1e-12)
+                dzp_tot = dzp + A @ psi
+                jac, jac_fixed = dCz + C @ dzp_tot, dCz + C @ dzp
+                K = pr.z_cov @ C.T @ np.linalg.inv(pr.o_cov)
+                psi = (np.eye(2) - K @ C) @ dzp_tot - K @ dCz
             if t < 39:
-                b = update(model, pr, data.y[t + 1])
-        return pr.o_mean, jac
+                b = update(m, pr, data.y[t + 1])
+        return pr.o_mean, jac, jac_fixed
 
     h = 1e-6
     fd = np.zeros((2, len(th)))
     for k in range(len(th)):
         e = np.zeros(len(th))
         e[k] = h
-        fd[:, k] = (run(m0, th + e)[0] - run(m0, th - e)[0]) / (2 * h)
-    _, j_sens = run(deep.DeepModel(m0.params, m0.meta, sensitivity=True), th, record=True)
-    _, j_fixed = run(deep.DeepModel(m0.params, m0.meta, sensitivity=False), th, record=True)
+        fd[:, k] = (run(th + e)[0] - run(th - e)[0]) / (2 * h)
+    _, j_sens, j_fixed = run(th, record=True)
     err_s = np.linalg.norm(j_sens - fd) / np.linalg.norm(fd)
     err_f = np.linalg.norm(j_fixed - fd) / np.linalg.norm(fd)
     assert err_s < 0.1 and err_s < 0.5 * err_f
@@ -286,7 +299,7 @@ def test_sensitivity_mode_tracks_the_filter_derivative_better_than_a_fixed_belie
 
 @pytest.mark.parametrize("adapt", ["skip", "head"])
 def test_sensitivities_match_finite_differences(adapt):
-    m = deep.model_from_checkpoint(deep.ASSET, adapt=adapt)
+    m = model_from_checkpoint(ASSET, adapt=adapt)
     b, u = _belief(), 0.6
     zp, dzp, dod, A, C = m.sensitivities(b, u)
     th = m.get_params()
@@ -316,7 +329,7 @@ def test_sensitivities_match_finite_differences(adapt):
 
 @pytest.mark.parametrize("adapt", ["skip", "head"])
 def test_mean_only_gradient_is_the_fisher_score(adapt):
-    m = deep.model_from_checkpoint(deep.ASSET, adapt=adapt)
+    m = model_from_checkpoint(ASSET, adapt=adapt)
     b, u, y = _belief(), 0.6, np.array([0.55, -0.05])
     full = m.pred_loglik_grad(b, u, y, 0)
     part = m.pred_loglik_grad(b, u, y, 0, full=False)

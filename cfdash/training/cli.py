@@ -4,7 +4,7 @@
 
 Defaults reproduce the shipped checkpoint (`cfdash/assets/deep_default.npz`): the default plant,
 seed 0, the TrainConfig defaults. Progress (tqdm) and the calibration summary go to stderr; stdout
-gets one line, or one JSON object with --json. Top-level imports stay light (torch loads in main).
+gets one line, or one JSON object with --json. Top-level imports stay light (torch loads in train_deep).
 """
 
 from __future__ import annotations
@@ -13,7 +13,7 @@ import argparse
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    from .deep import TrainConfig
+    from .svi import TrainConfig
 
     d = TrainConfig()
     p.add_argument("--out", default="deep_sssm.npz", help="checkpoint path (.npz)")
@@ -33,8 +33,10 @@ def main(args: argparse.Namespace) -> int:
     import sys
     from dataclasses import replace
 
-    from ..scenario import get_scenario, load_scenario_file
-    from .deep import TrainConfig, save_checkpoint, train_deep
+    from ..core.models.deep_checkpoint import save_checkpoint
+    from ..core.registry import get_scenario
+    from ..core.scenario import load_scenario_file
+    from .svi import TrainConfig, train_deep
 
     sc = load_scenario_file(args.scenario_file) if args.scenario_file else get_scenario(args.scenario)
     if args.seed < 0:
