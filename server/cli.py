@@ -13,6 +13,8 @@ from __future__ import annotations
 import argparse
 import sys
 
+from .limits import DEFAULT_MAX_RUNS
+
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--host", default="127.0.0.1", help="bind address (default 127.0.0.1; others need CFDASH_TOKEN)")
@@ -22,7 +24,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--data-dir", default=None, help="telemetry and recordings (default ./data or CFDASH_DATA_DIR)")
     p.add_argument("--no-demo", action="store_true", help="do not start the demo run")
     p.add_argument("--demo-rate", type=float, default=20.0, help="demo run pacing in Hz (default 20)")
-    p.add_argument("--max-runs", type=int, default=None, help="most concurrent runs (default 8)")
+    p.add_argument("--max-runs", type=int, default=None, help=f"most concurrent runs (default {DEFAULT_MAX_RUNS})")
     p.add_argument("--no-record", action="store_true", help="no Rerun recordings")
     p.add_argument("--rerun-grpc-port", type=int, default=None,
                    help="serve each run live over gRPC on 127.0.0.1, from this port up")

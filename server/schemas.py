@@ -1,14 +1,24 @@
 """HTTP request and response schemas (pydantic only at the edge; converted once to core types).
 
-The deep checks (matrix shapes, NaN, tau > 0, unknown scenario or controller) are the core's
-`parse_scenario` / `parse_shift` and the run manager's, so the messages are the same everywhere.
+pydantic checks the types and ranges (limits from `server.limits`); `RunCreate.to_run_spec()` and
+`ShiftCreate.to_shift()` then convert the body, once, into the core's `RunSpec` / `Shift`, with the
+checks pydantic cannot make: registered scenario, controller and model names, and the scenario and
+shift contents (matrix shapes, NaN, tau > 0), which are the core's `parse_scenario` / `parse_shift`
+so that the messages name the field the same way everywhere.
 """
 
 from __future__ import annotations
 
+from collections.abc import Collection, Mapping
 from typing import Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, ValidationError
+
+from cfdash.core import registry
+from cfdash.core.records import RunSpec
+from cfdash.core.scenario import Scenario, ScenarioError, Shift, parse_scenario, parse_shift
+
+from . import limits
 
 RunState = Literal["running", "paused", "finished", "stopped", "failed"]
 
@@ -17,25 +27,97 @@ class RunCreate(BaseModel):
     """POST /runs. `steps` omitted: the scenario's length; null: until stopped. `rate_hz` null: as fast as it can."""
 
     model_config = ConfigDict(extra="forbid")
-    scenario: str | None = Field(None, description="a registered scenario name (GET /scenarios)", max_length=200)
+    scenario: str | None = Field(None, description="a registered scenario name (GET /scenarios)",
+                                 max_length=limits.MAX_SCENARIO_NAME)
     scenario_spec: dict[str, Any] | None = Field(None, description="a scenario object (SPEC section 2)")
-    controller: str = Field("cf", description="a registered controller (GET /controllers)", max_length=200)
-    model: str = Field("linear", description="model family: linear | deep", max_length=50)
-    seed: int = Field(0, ge=0, le=2**32 - 1)
-    steps: int | None = Field(None, ge=1, le=100_000_000)
-    rate_hz: float | None = Field(None, gt=0, le=10_000, allow_inf_nan=False)
+    controller: str = Field("cf", description="a registered controller (GET /controllers)",
+                            max_length=limits.MAX_CONTROLLER_NAME)
+    model: str = Field("linear", description="model family: linear | deep", max_length=limits.MAX_MODEL_NAME)
+    seed: int = Field(0, ge=0, le=limits.MAX_SEED)
+    steps: int | None = Field(None, ge=1, le=limits.MAX_STEPS)
+    rate_hz: float | None = Field(None, gt=0, le=limits.MAX_RATE_HZ, allow_inf_nan=False)
+
+    def to_run_spec(self) -> RunSpec:
+        """The core's run spec; ValueError / ScenarioError naming the field for what pydantic cannot check."""
+        sc = self._scenario()
+        controller = controller_name(self.controller)
+        model = model_name(self.model)
+        # `steps` omitted: the scenario's length; given (null: until stopped): as given
+        steps = self.steps if "steps" in self.model_fields_set else sc.steps
+        if steps is not None and steps != sc.steps:
+            sc = sc.with_steps(steps)
+        return RunSpec(scenario=sc, controller=controller, model=model, seed=self.seed, steps=steps,
+                       rate_hz=self.rate_hz)
+
+    def _scenario(self) -> Scenario:
+        if self.scenario is not None and self.scenario_spec is not None:
+            raise ValueError("scenario: give either 'scenario' (a name) or 'scenario_spec' (an object), not both")
+        if self.scenario_spec is None:
+            return registry.get_scenario(self.scenario if self.scenario is not None else "abrupt")
+        try:
+            return parse_scenario(self.scenario_spec)
+        except ScenarioError as e:
+            raise ScenarioError(f"scenario_spec.{e.field}" if e.field else "scenario_spec", e.message) from None
+
+
+def run_spec(body: RunCreate | Mapping[str, Any]) -> RunSpec:
+    """A POST /runs body (the model, or a dict validated by the same model) as the core's run spec.
+
+    For callers inside the process (the panel, scripts); pydantic's refusal becomes a ValueError
+    naming the field, like the HTTP answer's `detail`."""
+    if not isinstance(body, RunCreate):
+        try:
+            body = RunCreate.model_validate(body)
+        except ValidationError as e:
+            err = e.errors()[0]
+            raise ValueError(f"{field_path(tuple(err.get('loc', ())))}: {err.get('msg', 'invalid')}") from None
+    return body.to_run_spec()
+
+
+def controller_name(name: str, field: str = "controller") -> str:
+    """A registered controller's name, else ValueError naming `field`."""
+    return _known(name, registry.controller_names(), field)
+
+
+def model_name(name: str, field: str = "model") -> str:
+    """A registered model family's name, else ValueError naming `field`."""
+    return _known(name, registry.model_names(), field)
+
+
+def _known(name: str, known: Collection[str], field: str) -> str:
+    if not isinstance(name, str) or name not in known:
+        raise ValueError(f"{field}: must be one of {list(known)}, got {name!r}")
+    return name
+
+
+def field_path(loc: tuple) -> str:
+    """A pydantic error location as the dotted path the messages use: ("body", "to", 0, 1) -> "to[0][1]"."""
+    parts = [str(p) for p in loc if p not in ("body", "query", "path", "header")]
+    out = ""
+    for p in parts:
+        out += f"[{p}]" if p.isdigit() else (f".{p}" if out else p)
+    return out or ".".join(str(p) for p in loc)
 
 
 class ShiftCreate(BaseModel):
     """POST /runs/{id}/shifts: a shift of SPEC section 2; `at` omitted or null: the next step."""
 
     model_config = ConfigDict(extra="forbid")
-    at: int | None = Field(None, ge=0, le=2**62)
-    target: str = Field(..., description="A, B or C", max_length=10)
+    at: int | None = Field(None, ge=0, le=limits.MAX_STEP_INDEX)
+    target: str = Field(..., description="A, B or C", max_length=limits.MAX_SHIFT_WORD)
     to: list[list[float]] | None = Field(None, description="the final matrix")
     add: list[list[float]] | None = Field(None, description="added to the matrix's value at `at`")
-    profile: str = Field("step", description="step | exp", max_length=10)
+    profile: str = Field("step", description="step | exp", max_length=limits.MAX_SHIFT_WORD)
     tau: float | None = Field(None, description="time constant of profile exp (> 0)")
+
+    def to_shift(self) -> Shift:
+        """The core's shift (ScenarioError naming the field: shapes, NaN, tau > 0, ...)."""
+        return live_shift(self.model_dump(exclude_unset=True))
+
+
+def live_shift(body: Any) -> Shift:
+    """A shift injected live (SPEC section 2): `at` optional, default the next step."""
+    return parse_shift(body, "", default_at=0)
 
 
 class RunPublic(BaseModel):

@@ -10,6 +10,8 @@ import ipaddress
 import os
 from dataclasses import dataclass, field
 
+from .limits import DEFAULT_MAX_RUNS
+
 LOOPBACK_NAMES = {"localhost", "localhost.localdomain", "ip6-localhost"}
 
 
@@ -31,7 +33,7 @@ class Settings:
     demo: bool = True
     demo_rate_hz: float = 20.0
     demo_shift_period: int = 300
-    max_runs: int = 8
+    max_runs: int = DEFAULT_MAX_RUNS
     token: str | None = None
     record: bool = True
     rerun_grpc_port: int | None = None

@@ -1,0 +1,30 @@
+"""Every limit of the service, defined once: the request schemas, the run manager, the routes and
+the settings read them from here."""
+
+from __future__ import annotations
+
+# --- a run (POST /runs)
+MAX_STEPS = 100_000_000          # `steps`
+MAX_RATE_HZ = 10_000.0           # `rate_hz` (> 0)
+MAX_SEED = 2**32 - 1             # `seed` (>= 0)
+MAX_STEP_INDEX = 2**62           # a step number: a shift's `at`, the `since` of a page or a stream
+
+# --- lengths of names and short strings in requests
+MAX_SCENARIO_NAME = 200
+MAX_CONTROLLER_NAME = 200
+MAX_MODEL_NAME = 50
+MAX_LOCKSTEP_NAME = 100          # the `lockstep_with` query parameter
+MAX_SHIFT_WORD = 10              # a shift's `target` and `profile`
+MAX_LAST_EVENT_ID = 30           # the SSE `Last-Event-ID` header
+
+# --- the service
+DEFAULT_MAX_RUNS = 8             # runs active (running or paused) at once; a lockstep pair counts as two
+MAX_HISTORY = 1000               # finished runs kept in memory (the files stay on disk)
+MAX_SUBSCRIBERS = 64             # per run: each costs the worker a callback per step
+COMMAND_TIMEOUT_S = 10.0         # how long a command waits for the run's worker to take it
+MAX_LAG_S = 1.0                  # a paced run further behind its schedule than this restarts the schedule
+
+# --- telemetry pages and streams
+MAX_PAGE = 10_000                # records per telemetry page, whatever `limit` asks
+MAX_TELEMETRY_LIMIT = 100_000    # the largest `limit` accepted
+SSE_QUEUE = 4096                 # events buffered per stream; the oldest are dropped for a slow client
