@@ -27,11 +27,16 @@ from fastapi.responses import FileResponse, HTMLResponse, JSONResponse
 from fastapi.staticfiles import StaticFiles
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
-from cfdash.core.scenario import A1, A2, ScenarioError
+from cfdash.core import registry
+from cfdash.core.records import RunSpec
+from cfdash.core.scenario import A1, A2, ScenarioError, parse_shift
 
-from .manager import ConflictError, RunLimitError, RunManager, UnknownRun
+from .errors import ConflictError, RunLimitError, UnknownRun
+from .manager import RunManager
 from .routes import controllers, health, runs, scenarios
+from .schemas import field_path
 from .settings import Settings
+from .worker import Cycle
 
 log = logging.getLogger("cfdash.server")
 
@@ -57,14 +62,14 @@ def find_static_dir() -> Path | None:
     return None
 
 
-def demo_spec(settings: Settings) -> tuple[dict, tuple[int, list[dict]]]:
+def demo_spec(settings: Settings) -> tuple[RunSpec, Cycle]:
     """The demo: abrupt scenario, cf, ~20 Hz, until stopped; after the scenario's own shift to A2 at
     t=300, A flips back to A1 and to A2 again every `demo_shift_period` steps."""
-    spec = {"scenario": "abrupt", "controller": "cf", "model": "linear", "seed": 0, "steps": None,
-            "rate_hz": settings.demo_rate_hz}
-    cycle = [{"target": "A", "to": [list(r) for r in A1], "profile": "step"},
-             {"target": "A", "to": [list(r) for r in A2], "profile": "step"}]
-    return spec, (settings.demo_shift_period, cycle)
+    spec = RunSpec(registry.get_scenario("abrupt"), "cf", "linear", seed=0, steps=None,
+                   rate_hz=settings.demo_rate_hz)
+    shifts = tuple(parse_shift({"target": "A", "to": m, "profile": "step"}, f"cycle[{i}]", default_at=0)
+                   for i, m in enumerate((A1, A2)))
+    return spec, Cycle(settings.demo_shift_period, shifts)
 
 
 def _error(status: int, detail: str, field: str | None = None) -> JSONResponse:
@@ -76,20 +81,12 @@ def _field_of(msg: str) -> str | None:
     return head if head and " " not in head and len(head) < 120 else None
 
 
-def _loc(loc: tuple) -> str:
-    parts = [str(p) for p in loc if p not in ("body", "query", "path", "header")]
-    out = ""
-    for p in parts:
-        out += f"[{p}]" if p.isdigit() else (f".{p}" if out else p)
-    return out or ".".join(str(p) for p in loc)
-
-
 def install_error_handlers(app: FastAPI) -> None:
     @app.exception_handler(RequestValidationError)
     async def _validation(request: Request, exc: RequestValidationError) -> JSONResponse:
         errs = []
         for e in exc.errors():
-            field = _loc(tuple(e.get("loc", ())))
+            field = field_path(tuple(e.get("loc", ())))
             msg = str(e.get("msg", "invalid"))
             if e.get("type") == "json_invalid":
                 field, msg = "body", "is not valid JSON"

@@ -7,7 +7,8 @@ from typing import Annotated
 
 from fastapi import Depends, HTTPException, Request
 
-from .manager import RunManager, UnknownRun
+from .errors import UnknownRun
+from .manager import RunManager
 from .settings import Settings
 
 

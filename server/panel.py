@@ -29,9 +29,14 @@ from typing import Any
 
 import numpy as np
 
-from cfdash.core.scenario import A2, DC_OBS, SCENARIOS, get_scenario, parse_scenario
+from cfdash.core import registry
+from cfdash.core.records import StepRecord, decode_records
+from cfdash.core.scenario import A2, C0, DC_OBS, PAPER_SCENARIOS, parse_scenario
 
 from . import panel_views as pv
+from .commands import Command, InjectShift, Pause, Resume, Stop
+from .run import FINAL, StepEvent
+from .schemas import live_shift, run_spec
 
 log = logging.getLogger("cfdash.panel")
 
@@ -41,17 +46,22 @@ MAX_DUTY = 0.10                # most of one core the chart/scene pushes may tak
 RUNLIST_EVERY_S = 1.0
 NONE = "(none)"
 
-PRESETS: dict[str, dict[str, Any]] = {
-    "abrupt": {"target": "A", "to": [list(r) for r in A2], "profile": "step"},
-    "obs-drift": {"target": "C", "add": [list(r) for r in DC_OBS], "profile": "exp", "tau": 80},
-    "gradual": {"target": "A", "to": [list(r) for r in A2], "profile": "exp", "tau": 120},
-}
+def _paper_shift(name: str) -> dict[str, Any]:
+    """The shift of a paper scenario as a live shift body (no `at`: the next step)."""
+    d = registry.get_scenario(name).shifts[0].to_dict()
+    d.pop("at")
+    return d
+
+
+# The preset buttons inject the paper scenarios' own shifts (their definitions in cfdash.core.scenario).
+PRESETS: dict[str, dict[str, Any]] = {name: _paper_shift(name) for name in PAPER_SCENARIOS}
+_PRESET_TITLES = {"abrupt": "Abrupt: A -> A2", "obs-drift": "Obs drift: C += dC", "gradual": "Gradual: A -> A2"}
+PRESET_LABELS = {k: f"{_PRESET_TITLES[k]} ({p['profile']}" + (f", tau {p['tau']:g})" if "tau" in p else ")")
+                 for k, p in PRESETS.items()}
 MATRIX_SHAPES = {"A": (2, 2), "B": (2, 1), "C": (2, 2)}
 MATRIX_EXAMPLES = {("A", "to"): [list(r) for r in A2], ("A", "add"): [[0.0, 0.1], [-0.05, 0.0]],
                    ("B", "to"): [[0.03], [0.06]], ("B", "add"): [[-0.02], [-0.04]],
-                   ("C", "to"): [[1.35, 0.1], [-0.1, 1.25]], ("C", "add"): [list(r) for r in DC_OBS]}
-PRESET_LABELS = {"abrupt": "Abrupt: A -> A2 (step)", "obs-drift": "Obs drift: C += dC (exp, tau 80)",
-                 "gradual": "Gradual: A -> A2 (exp, tau 120)"}
+                   ("C", "to"): (np.array(C0) + np.array(DC_OBS)).tolist(), ("C", "add"): [list(r) for r in DC_OBS]}
 
 
 def custom_shift(target: str, kind: str, matrix_text: str, profile: str, tau: float, at_text: str) -> dict:
@@ -76,8 +86,8 @@ def _scheduled_shift_times(info: dict) -> list[int]:
     """Shift times from the run's scenario (a registered name or a SPEC section-2 dict)."""
     sc = info.get("scenario")
     try:
-        if isinstance(sc, str) and sc in SCENARIOS:
-            return [s.at for s in get_scenario(sc).shifts]
+        if isinstance(sc, str) and sc in registry.scenario_names():
+            return [s.at for s in registry.get_scenario(sc).shifts]
         if isinstance(sc, dict):
             return [s.at for s in parse_scenario(sc).shifts]
     except Exception:   # a bad scenario never reaches a run; this is only a display hint
@@ -90,7 +100,7 @@ class _Feed:
 
     def __init__(self, manager: Any, run_id: str, info: dict):
         self.run_id = run_id
-        self.records: deque[dict] = deque(maxlen=HISTORY)
+        self.records: deque[StepRecord] = deque(maxlen=HISTORY)
         self.shift_times: list[int] = _scheduled_shift_times(info) + [
             int(e["at"]) for e in info.get("shifts") or [] if isinstance(e, dict) and isinstance(e.get("at"), int)]
         self.events: deque[str] = deque(maxlen=8)
@@ -100,23 +110,21 @@ class _Feed:
         self._unsub = manager.subscribe(run_id, self._on_event)
         t_now = int(info.get("t") or 0)
         try:
-            hist = manager.telemetry(run_id, max(0, t_now - HISTORY), HISTORY)
+            lines = manager.telemetry_json(run_id, max(0, t_now - HISTORY), HISTORY)
+            hist = decode_records("\n".join(lines))
         except Exception as e:   # history is a nicety; the live feed is what matters
             log.warning("panel: no telemetry backfill for %s: %s", run_id, e)
             hist = []
-        if isinstance(hist, dict):
-            hist = hist.get("records") or hist.get("items") or []
         with self._lock:
-            first = self.records[0]["t"] if self.records else None
-            old = [r for r in hist if isinstance(r, dict) and "t" in r and (first is None or r["t"] < first)]
-            self.records.extendleft(reversed(old))
+            first = self.records[0].t if self.records else None
+            self.records.extendleft(reversed([r for r in hist if first is None or r.t < first]))
             self.version += 1
 
-    def _on_event(self, event: str, data: dict) -> None:
+    def _on_event(self, event: str, data: Any) -> None:
         # Called on the run's worker thread: append only, never block.
         with self._lock:
-            if event == "step":
-                self.records.append(data)
+            if isinstance(data, StepEvent):
+                self.records.append(data.record)
             elif event == "shift":
                 at = data.get("applies_at", data.get("at"))
                 if isinstance(at, int):
@@ -128,7 +136,7 @@ class _Feed:
                 self.events.append(f"state -> {self.state}")
             self.version += 1
 
-    def snapshot(self, n: int) -> tuple[list[dict], list[int], int]:
+    def snapshot(self, n: int) -> tuple[list[StepRecord], list[int], int]:
         with self._lock:
             k = len(self.records)
             recs = [self.records[i] for i in range(max(0, k - n), k)]
@@ -174,8 +182,7 @@ class Panel:
 
     # ------------------------------------------------------------------ construction (one thread)
     def _build(self) -> None:
-        from cfdash.core.controllers import CONTROLLERS, MODEL_FAMILIES
-
+        controllers = registry.controller_names()
         s, gui = self.server, self.server.gui
         gui.configure_theme(control_width="medium", show_share_button=False,
                             titlebar_content=None, brand_color=(31, 119, 180))
@@ -193,15 +200,16 @@ class Panel:
             self.h_stop = gui.add_button("Stop", color="red", icon=viser_icon("PLAYER_STOP"))
             self.h_msg = gui.add_markdown("")
         with gui.add_folder("Start a run", expand_by_default=False):
-            self.h_scn = gui.add_dropdown("Scenario", options=tuple(SCENARIOS), initial_value="abrupt")
-            self.h_ctl = gui.add_dropdown("Controller", options=tuple(CONTROLLERS), initial_value="cf")
-            self.h_mdl = gui.add_dropdown("Model", options=tuple(MODEL_FAMILIES), initial_value="linear")
+            self.h_scn = gui.add_dropdown("Scenario", options=tuple(registry.scenario_names()),
+                                          initial_value="abrupt")
+            self.h_ctl = gui.add_dropdown("Controller", options=tuple(controllers), initial_value="cf")
+            self.h_mdl = gui.add_dropdown("Model", options=tuple(registry.model_names()), initial_value="linear")
             self.h_seed = gui.add_number("Seed", initial_value=0, min=0, step=1)
             self.h_steps = gui.add_number("Steps (0 = scenario, -1 = until stopped)", initial_value=0, min=-1,
                                           step=1)
             self.h_rate = gui.add_number("Rate Hz (0 = max)", initial_value=25.0, min=0.0, step=1.0)
             self.h_cmp = gui.add_checkbox("Compare (lockstep)", initial_value=True)
-            self.h_basectl = gui.add_dropdown("Baseline", options=tuple(c for c in CONTROLLERS if c != "cf"),
+            self.h_basectl = gui.add_dropdown("Baseline", options=tuple(c for c in controllers if c != "cf"),
                                               initial_value="nominal")
             self.h_start = gui.add_button("Start", color="green", icon=viser_icon("PLAYER_PLAY"))
         with gui.add_folder("Inject a shift", expand_by_default=False):
@@ -291,8 +299,8 @@ class Panel:
             self._user_chose_none = v == NONE
             self._wanted = None if v == NONE else v
 
-        for name, btn in (("pause", self.h_pause), ("resume", self.h_resume), ("stop", self.h_stop)):
-            btn.on_click(functools.partial(self._on_command, name))
+        for cmd, btn in ((Pause(), self.h_pause), (Resume(), self.h_resume), (Stop(), self.h_stop)):
+            btn.on_click(functools.partial(self._on_command, cmd))
         for key, btn in self.h_presets.items():
             btn.on_click(functools.partial(self._on_preset, key))
         self.h_apply.on_click(lambda _ev: self._custom())
@@ -313,8 +321,8 @@ class Panel:
         if shape != MATRIX_SHAPES[tgt]:
             self.h_mat.value = json.dumps(MATRIX_EXAMPLES[(tgt, kind)])  # type: ignore[misc]
 
-    def _on_command(self, name: str, _ev: Any) -> None:
-        self._command(name, None)
+    def _on_command(self, cmd: Command, _ev: Any) -> None:
+        self._command(cmd)
 
     def _on_preset(self, key: str, _ev: Any) -> None:
         self._preset(key)
@@ -330,21 +338,30 @@ class Panel:
     def _current(self) -> str | None:
         return self.feed.run_id if self.feed else None
 
-    def _command(self, name: str, payload: dict | None) -> Any:
+    def _command(self, cmd: Command) -> Any:
+        name = _COMMAND_NAMES[type(cmd)]
         rid = self._current()
         if rid is None:
             self._say("Select or start a run first.")
             return None
         try:
-            out = self.manager.command(rid, name, payload)
-        except Exception as e:     # refused input or a finished run: show it, never crash
+            out = self.manager.command(rid, cmd)
+        except Exception as e:     # a finished run, a refused state change: show it, never crash
             self._say(f"**{name} refused:** {e}")
             return None
-        if name == "shift":
+        if isinstance(cmd, InjectShift):
             self._say(f"shift applies at t={_applies_at(out)}")
         else:
             self._say(f"{name}: {out.get('state', out) if isinstance(out, dict) else out}")
         return out
+
+    def _shift(self, body: dict) -> None:
+        try:
+            cmd = InjectShift(live_shift(body))
+        except ValueError as e:    # ScenarioError naming the field
+            self._say(f"**shift refused:** {e}")
+            return
+        self._command(cmd)
 
     def _shift_at(self) -> dict:
         at = self.h_at.value.strip()
@@ -361,7 +378,7 @@ class Panel:
         except ValueError as e:
             self._say(f"**shift refused:** {e}")
             return
-        self._command("shift", body)
+        self._shift(body)
 
     def _custom(self) -> None:
         try:
@@ -370,7 +387,7 @@ class Panel:
         except ValueError as e:
             self._say(f"**shift refused:** {e}")
             return
-        self._command("shift", body)
+        self._shift(body)
 
     def _start(self) -> None:
         spec: dict[str, Any] = {"scenario": self.h_scn.value, "controller": self.h_ctl.value,
@@ -381,7 +398,7 @@ class Panel:
             spec["steps"] = None if steps < 0 else steps
         lock = self.h_basectl.value if self.h_cmp.value else None
         try:
-            ids = self.manager.create(spec, lockstep_with=lock)
+            ids = self.manager.create(run_spec(spec), lockstep_with=lock)
         except Exception as e:
             self._say(f"**start refused:** {e}")
             return
@@ -411,7 +428,7 @@ class Panel:
                 self.h_msg.content = getattr(self, "_msg", "")
                 self._dirty = False
             return
-        if self.feed.state in ("finished", "stopped", "failed") and not self._final_info:
+        if self.feed.state in FINAL and not self._final_info:
             self._final_info = True     # once: the final metrics and error for the status line
             try:
                 self._info = self.manager.get(self.feed.run_id)
@@ -420,7 +437,7 @@ class Panel:
             self._dirty = True
         recs, shifts, ver = self.feed.snapshot(int(self.h_window.value))
         bver = -1
-        base_recs: list[dict] = []
+        base_recs: list[StepRecord] = []
         if self.base is not None:
             base_recs, _bs, bver = self.base.snapshot(int(self.h_window.value) + 50)
         vkey = (ver, bver)
@@ -523,38 +540,31 @@ class Panel:
         self.s_lab1.position = (half[0] + 0.1, 0.0, 0.0)
         self.s_lab2.position = (0.0, half[1] + 0.1, 0.0)
 
-    def _draw_scene(self, recs: list[dict], base_recs: list[dict]) -> None:
+    def _draw_scene(self, recs: list[StepRecord], base_recs: list[StepRecord]) -> None:
         last = recs[-1]
-        bnd = last.get("bounds") or {}
-        if bnd.get("x_max"):
-            self._set_box(bnd["x_max"])
-        if bnd.get("x_tight"):
-            self.s_tight.points = pv.box_segments(bnd["x_tight"], 0.012)
-        x, xh = last["x"], last["x_hat"]
+        self._set_box(last.bounds.x_max)
+        self.s_tight.points = pv.box_segments(last.bounds.x_tight, 0.012)
+        x, xh = last.x, last.x_hat
         self.s_x.position = (x[0], x[1], 0.02)
         self.s_xhat.position = (xh[0], xh[1], 0.04)
-        self.s_ell.points = pv.ellipse_segments(xh, last["z_cov"], pv.CHI2_95_2D * float(self.h_ell.value), z=0.015)
-        self.s_ref.points = self._cross(float(last["r"]), 0.0)
-        plan = (last.get("plan") or {}).get("x")
-        if plan:
-            self.s_plan.points = pv.polyline_segments([xh[:2]] + list(plan), 0.013)
+        self.s_ell.points = pv.ellipse_segments(xh, last.z_cov, pv.CHI2_95_2D * float(self.h_ell.value), z=0.015)
+        self.s_ref.points = self._cross(float(last.r), 0.0)
+        if last.plan is not None and last.plan.x:
+            self.s_plan.points = pv.polyline_segments([xh[:2]] + list(last.plan.x), 0.013)
         if self.h_trail.value:
-            tr = np.array([[r["x"][0], r["x"][1], 0.005] for r in recs[-300:]])
+            tr = np.array([[r.x[0], r.x[1], 0.005] for r in recs[-300:]])
             self.s_trail.points = tr
             self.s_trail.visible = True
         else:
             self.s_trail.visible = False
         if base_recs and self.base is not None:
             b = base_recs[-1]
-            self.s_bx.position = (b["x"][0], b["x"][1], 0.012)
-            bplan = (b.get("plan") or {}).get("x")
-            if bplan:
-                self.s_bplan.points = pv.polyline_segments([b["x_hat"][:2]] + list(bplan), 0.011)
-            btight = (b.get("bounds") or {}).get("x_tight")
-            if btight:
-                self.s_btight.points = pv.box_segments(btight, 0.011)
+            self.s_bx.position = (b.x[0], b.x[1], 0.012)
+            if b.plan is not None and b.plan.x:
+                self.s_bplan.points = pv.polyline_segments([b.x_hat[:2]] + list(b.plan.x), 0.011)
+            self.s_btight.points = pv.box_segments(b.bounds.x_tight, 0.011)
 
-    def _draw_status(self, recs: list[dict]) -> None:
+    def _draw_status(self, recs: list[StepRecord]) -> None:
         f = self.feed
         assert f is not None
         info = getattr(self, "_info", {})
@@ -564,9 +574,9 @@ class Panel:
             head += f"  \npaired (lockstep, orange) **{self.base.run_id}** · {self._base_ctl} ({self.base.state})"
         if recs:
             r = recs[-1]
-            head += (f"  \nt = {r['t']} · S_norm {r['surprise_norm']:.2f} · CFI {r['cfi']:.2f} · "
-                     f"QP {r['qp_status']} ({r['qp_iters']} it){' · FALLBACK' if r.get('fallback') else ''}")
-        m = info.get("metrics") if f.state in ("finished", "stopped", "failed") else None
+            head += (f"  \nt = {r.t} · S_norm {r.surprise_norm:.2f} · CFI {r.cfi:.2f} · "
+                     f"QP {r.qp_status} ({r.qp_iters} it){' · FALLBACK' if r.fallback else ''}")
+        m = info.get("metrics") if f.state in FINAL else None
         if isinstance(m, dict):
             head += "  \n" + " · ".join(f"{k} {_fmt(m.get(k))}" for k in
                                        ("rmse_x1_post", "violations", "cfi_max", "recovery_steps", "qp_failures"))
@@ -595,6 +605,9 @@ def _newest_primary(runs: list[dict]) -> str:
     prim = [r["id"] for i, r in enumerate(runs) if pos.get(r.get("paired_with") or "", len(runs)) > i]
     live = [r["id"] for r in runs if r.get("state") in ("running", "paused") and r["id"] in prim]
     return (live or prim or [runs[-1]["id"]])[-1]
+
+
+_COMMAND_NAMES: dict[type, str] = {Pause: "pause", Resume: "resume", Stop: "stop", InjectShift: "shift"}
 
 
 def _fmt(v: Any) -> str:

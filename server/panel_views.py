@@ -1,4 +1,4 @@
-"""What the live panel draws, as pure functions of step records (SPEC section 7).
+"""What the live panel draws, as pure functions of step records (`cfdash.core.records.StepRecord`).
 
 No viser here: `server.panel` owns the GUI handles and the threads; this module turns a window of
 step records (and, in compare mode, the paired baseline run's records) into uPlot data tuples and
@@ -27,6 +27,8 @@ from typing import Any
 
 import numpy as np
 
+from cfdash.core.records import StepRecord
+
 # Colours: the watched run in saturated hues; the paired baseline as a wide translucent orange band
 # drawn under it (visible even where both runs coincide); bounds in red.
 BLUE, GREEN, GREY, RED, ORANGE, PURPLE, TEAL = ("#1f77b4", "#2ca02c", "#7f7f7f", "#d62728", "#ff7f0e",
@@ -41,7 +43,7 @@ class Line:
     """One uPlot series: `get(record) -> float`; `baseline` reads the paired run's record."""
 
     label: str
-    get: Callable[[dict], float]
+    get: Callable[[StepRecord], float]
     stroke: str
     width: float = 1.5
     dash: tuple[float, ...] | None = None
@@ -60,53 +62,43 @@ class Chart:
     extra_scales: dict[str, Any] = field(default_factory=dict)
 
 
-def _i(key: str, i: int) -> Callable[[dict], float]:
-    return lambda r: r[key][i]
-
-
-def _b(key: str, i: int | None = None) -> Callable[[dict], float]:
-    if i is None:
-        return lambda r: r["bounds"][key]
-    return lambda r: r["bounds"][key][i]
-
-
 CHARTS: tuple[Chart, ...] = (
     Chart("x1", "x1 vs reference", (
-        Line("x1 baseline", _i("x", 0), BASE, 4.0, baseline=True),
-        Line("r", lambda r: r["r"], GREY, 1.5, (6, 4)),
-        Line("x1", _i("x", 0), BLUE, 2.0),
-        Line("x_hat1", _i("x_hat", 0), GREEN, 1.5, (3, 3)),
+        Line("x1 baseline", lambda r: r.x[0], BASE, 4.0, baseline=True),
+        Line("r", lambda r: r.r, GREY, 1.5, (6, 4)),
+        Line("x1", lambda r: r.x[0], BLUE, 2.0),
+        Line("x_hat1", lambda r: r.x_hat[0], GREEN, 1.5, (3, 3)),
     ), y_label="x1"),
     Chart("x2", "x2 (regulated to 0)", (
-        Line("x2 baseline", _i("x", 1), BASE, 4.0, baseline=True),
-        Line("x2", _i("x", 1), BLUE, 2.0),
-        Line("x_hat2", _i("x_hat", 1), GREEN, 1.5, (3, 3)),
+        Line("x2 baseline", lambda r: r.x[1], BASE, 4.0, baseline=True),
+        Line("x2", lambda r: r.x[1], BLUE, 2.0),
+        Line("x_hat2", lambda r: r.x_hat[1], GREEN, 1.5, (3, 3)),
     ), y_label="x2"),
     Chart("u", "input u and its bounds", (
-        Line("u baseline", lambda r: r["u"], BASE, 4.0, baseline=True),
-        Line("u", lambda r: r["u"], BLUE, 2.0),
-        Line("+u_max", _b("u_max"), RED, 1.0, (6, 4)),
-        Line("-u_max", lambda r: -r["bounds"]["u_max"], RED, 1.0, (6, 4)),
+        Line("u baseline", lambda r: r.u, BASE, 4.0, baseline=True),
+        Line("u", lambda r: r.u, BLUE, 2.0),
+        Line("+u_max", lambda r: r.bounds.u_max, RED, 1.0, (6, 4)),
+        Line("-u_max", lambda r: -r.bounds.u_max, RED, 1.0, (6, 4)),
     ), y_label="u"),
     Chart("surprise", "surprise: raw, normalised; alpha (right)", (
-        Line("S norm baseline", lambda r: r["surprise_norm"], BASE, 4.0, baseline=True),
-        Line("S raw", lambda r: r["surprise"], PURPLE, 1.0),
-        Line("S norm", lambda r: r["surprise_norm"], RED, 2.0),
-        Line("alpha", lambda r: r["alpha"], GREEN, 1.5, scale="alpha"),
+        Line("S norm baseline", lambda r: r.surprise_norm, BASE, 4.0, baseline=True),
+        Line("S raw", lambda r: r.surprise, PURPLE, 1.0),
+        Line("S norm", lambda r: r.surprise_norm, RED, 2.0),
+        Line("alpha", lambda r: r.alpha, GREEN, 1.5, scale="alpha"),
     ), right_scale="alpha", right_label="alpha", y_label="S"),
     Chart("cfi", "CFI = ||dtheta|| / epsilon (limit 1.0)", (
-        Line("CFI baseline", lambda r: r["cfi"], BASE, 4.0, baseline=True),
-        Line("CFI", lambda r: r["cfi"], BLUE, 2.0),
+        Line("CFI baseline", lambda r: r.cfi, BASE, 4.0, baseline=True),
+        Line("CFI", lambda r: r.cfi, BLUE, 2.0),
         Line("1.0", lambda r: 1.0, RED, 1.0, (6, 4)),
     ), y_label="CFI", extra_scales={"y": {"range": (0.0, 1.2)}}),
     Chart("tighten", "tightening beta (left) vs bounds (right)", (
-        Line("beta1 baseline", _i("beta", 0), BASE, 4.0, baseline=True),
-        Line("beta1", _i("beta", 0), BLUE, 2.0),
-        Line("beta2", _i("beta", 1), TEAL, 2.0),
-        Line("x_max1", _b("x_max", 0), RED, 1.0, (6, 4), scale="bound"),
-        Line("x_tight1", _b("x_tight", 0), BLUE, 1.0, (2, 2), scale="bound"),
-        Line("x_max2", _b("x_max", 1), PURPLE, 1.0, (6, 4), scale="bound"),
-        Line("x_tight2", _b("x_tight", 1), TEAL, 1.0, (2, 2), scale="bound"),
+        Line("beta1 baseline", lambda r: r.beta[0], BASE, 4.0, baseline=True),
+        Line("beta1", lambda r: r.beta[0], BLUE, 2.0),
+        Line("beta2", lambda r: r.beta[1], TEAL, 2.0),
+        Line("x_max1", lambda r: r.bounds.x_max[0], RED, 1.0, (6, 4), scale="bound"),
+        Line("x_tight1", lambda r: r.bounds.x_tight[0], BLUE, 1.0, (2, 2), scale="bound"),
+        Line("x_max2", lambda r: r.bounds.x_max[1], PURPLE, 1.0, (6, 4), scale="bound"),
+        Line("x_tight2", lambda r: r.bounds.x_tight[1], TEAL, 1.0, (2, 2), scale="bound"),
     ), right_scale="bound", right_label="bound", y_label="beta"),
 )
 
@@ -133,12 +125,12 @@ def uplot_config(chart: Chart, compare: bool) -> dict[str, Any]:
     return {"series": tuple(series), "scales": scales, "axes": tuple(axes), "title": chart.title}
 
 
-def _val(get: Callable[[dict], float], rec: dict | None) -> float:
+def _val(get: Callable[[StepRecord], float], rec: StepRecord | None) -> float:
     if rec is None:
         return math.nan
     try:
         v = float(get(rec))
-    except (KeyError, IndexError, TypeError, ValueError):
+    except (IndexError, TypeError, ValueError):   # a null (diverged) value read back from JSON
         return math.nan
     return v
 
@@ -160,7 +152,7 @@ COLUMNS: tuple[tuple[str, int, Line], ...] = tuple((ch.key, j, ln) for ch in CHA
 _COL = {(key, j): c for c, (key, j, _ln) in enumerate(COLUMNS)}
 
 
-def record_row(rec: dict | None) -> np.ndarray:
+def record_row(rec: StepRecord | None) -> np.ndarray:
     """All chart values of one record, in COLUMNS order (NaN where the record lacks one)."""
     return np.array([_val(ln.get, rec) for _k, _j, ln in COLUMNS], dtype=float)
 
@@ -171,16 +163,15 @@ class RowCache:
     def __init__(self) -> None:
         self._rows: dict[int, np.ndarray] = {}
 
-    def matrix(self, recs: list[dict]) -> np.ndarray:
+    def matrix(self, recs: Sequence[StepRecord]) -> np.ndarray:
         old, new = self._rows, {}
         for r in recs:
-            t = int(r["t"])
-            row = old.get(t)
-            new[t] = row if row is not None else record_row(r)
+            row = old.get(r.t)
+            new[r.t] = row if row is not None else record_row(r)
         self._rows = new
         if not recs:
             return np.zeros((0, len(COLUMNS)))
-        return np.stack([new[int(r["t"])] for r in recs])
+        return np.stack([new[r.t] for r in recs])
 
     def rows_for(self, ts: np.ndarray) -> np.ndarray:
         """Rows at the given steps (NaN rows where this run has none), after `matrix`."""
@@ -188,7 +179,7 @@ class RowCache:
         return np.stack([self._rows.get(int(t), nan) for t in ts]) if len(ts) else np.zeros((0, len(COLUMNS)))
 
 
-def all_chart_data(recs: list[dict], base_recs: list[dict] | None, shift_times: list[int],
+def all_chart_data(recs: Sequence[StepRecord], base_recs: Sequence[StepRecord] | None, shift_times: list[int],
                    rows: RowCache | None = None, base_rows: RowCache | None = None) -> dict[str, tuple]:
     """{chart key: uPlot data tuple (t, one array per line, marker)} for a window of records.
 
@@ -197,7 +188,7 @@ def all_chart_data(recs: list[dict], base_recs: list[dict] | None, shift_times: 
     """
     rows = rows or RowCache()
     M = rows.matrix(recs)
-    t = np.array([r["t"] for r in recs], dtype=float)
+    t = np.array([r.t for r in recs], dtype=float)
     if base_recs is not None:
         base_rows = base_rows or RowCache()
         base_rows.matrix(base_recs)
@@ -216,7 +207,7 @@ def all_chart_data(recs: list[dict], base_recs: list[dict] | None, shift_times: 
     return out
 
 
-def chart_data(chart: Chart, recs: list[dict], base_by_t: dict[int, dict] | None,
+def chart_data(chart: Chart, recs: Sequence[StepRecord], base_by_t: dict[int, StepRecord] | None,
                shift_times: list[int]) -> tuple[np.ndarray, ...]:
     """The uPlot data tuple of one chart (see all_chart_data); `base_by_t` maps t -> baseline record."""
     base = None if base_by_t is None else list(base_by_t.values())

@@ -2,7 +2,7 @@ from __future__ import annotations
 
 from fastapi import APIRouter
 
-from cfdash.core.controllers import CONTROLLERS, MODEL_FAMILIES
+from cfdash.core import registry
 
 from ..schemas import ControllerInfo
 
@@ -12,4 +12,6 @@ router = APIRouter(tags=["controllers"])
 @router.get("/controllers", response_model=list[ControllerInfo])
 def controllers() -> list[dict]:
     """The registered controllers (`oracle` ignores the model family)."""
-    return [{"name": n, "description": c.description, "models": list(MODEL_FAMILIES)} for n, c in CONTROLLERS.items()]
+    models = registry.model_names()
+    return [{"name": n, "description": registry.get_controller(n).description, "models": models}
+            for n in registry.controller_names()]

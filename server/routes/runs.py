@@ -18,14 +18,23 @@ from fastapi.sse import EventSourceResponse, format_sse_event
 
 from cfdash.telemetry.store import encode
 
+from ..commands import Command, InjectShift, Pause, Resume, Stop
 from ..deps import AuthDep, ManagerDep, RunIdDep
-from ..manager import FINAL, MAX_SUBSCRIBERS, RunLimitError
+from ..errors import RunLimitError
+from ..limits import (
+    MAX_LAST_EVENT_ID,
+    MAX_LOCKSTEP_NAME,
+    MAX_PAGE,
+    MAX_STEP_INDEX,
+    MAX_SUBSCRIBERS,
+    MAX_TELEMETRY_LIMIT,
+    SSE_QUEUE,
+)
+from ..run import FINAL, StepEvent
 from ..schemas import CommandDone, ErrorOut, RunCreate, RunPublic, ShiftAccepted, ShiftCreate
 
 router = APIRouter(tags=["runs"])
 
-MAX_PAGE = 10_000          # records per telemetry page, whatever `limit` asks
-SSE_QUEUE = 4096           # per subscriber; the oldest events are dropped for a slow client
 ERRORS: dict[int | str, dict[str, Any]] = {404: {"model": ErrorOut}, 409: {"model": ErrorOut},
                                            422: {"model": ErrorOut}}
 
@@ -33,10 +42,10 @@ ERRORS: dict[int | str, dict[str, Any]] = {404: {"model": ErrorOut}, 409: {"mode
 @router.post("/runs", status_code=201, response_model=RunPublic,
              responses={**ERRORS, 401: {"model": ErrorOut}, 429: {"model": ErrorOut}})
 def create_run(body: RunCreate, manager: ManagerDep, _auth: AuthDep,
-               lockstep_with: Annotated[str | None, Query(max_length=100, description=(
+               lockstep_with: Annotated[str | None, Query(max_length=MAX_LOCKSTEP_NAME, description=(
                    "also start a baseline run of this controller, stepped in lockstep"))] = None) -> dict:
     """Start a run. `steps` omitted: the scenario's length; `steps: null`: until stopped."""
-    ids = manager.create(body.model_dump(exclude_unset=True), lockstep_with=lockstep_with)
+    ids = manager.create(body.to_run_spec(), lockstep_with=lockstep_with)
     return manager.get(ids[0])
 
 
@@ -56,30 +65,30 @@ def get_run(run_id: RunIdDep, manager: ManagerDep) -> dict:
              responses={**ERRORS, 401: {"model": ErrorOut}})
 def inject_shift(run_id: RunIdDep, body: ShiftCreate, manager: ManagerDep, _auth: AuthDep) -> dict:
     """Inject a shift (SPEC section 2, `at` optional: the next step). Returns the step it applies at."""
-    return manager.command(run_id, "shift", body.model_dump(exclude_unset=True))
+    return manager.command(run_id, InjectShift(body.to_shift()))
 
 
-def _command(run_id: str, manager, kind: str) -> dict:
-    manager.command(run_id, kind)
+def _command(run_id: str, manager, cmd: Command) -> dict:
+    manager.command(run_id, cmd)
     return {"id": run_id, "state": manager.get(run_id)["state"]}
 
 
 @router.post("/runs/{run_id}/pause", response_model=CommandDone, responses={**ERRORS, 401: {"model": ErrorOut}})
 def pause_run(run_id: RunIdDep, manager: ManagerDep, _auth: AuthDep) -> dict:
     """Pause a running run (409 otherwise)."""
-    return _command(run_id, manager, "pause")
+    return _command(run_id, manager, Pause())
 
 
 @router.post("/runs/{run_id}/resume", response_model=CommandDone, responses={**ERRORS, 401: {"model": ErrorOut}})
 def resume_run(run_id: RunIdDep, manager: ManagerDep, _auth: AuthDep) -> dict:
     """Resume a paused run (409 otherwise)."""
-    return _command(run_id, manager, "resume")
+    return _command(run_id, manager, Resume())
 
 
 @router.post("/runs/{run_id}/stop", response_model=CommandDone, responses={**ERRORS, 401: {"model": ErrorOut}})
 def stop_run(run_id: RunIdDep, manager: ManagerDep, _auth: AuthDep) -> dict:
     """Stop a running or paused run; returns once its telemetry and recording are closed."""
-    return _command(run_id, manager, "stop")
+    return _command(run_id, manager, Stop())
 
 
 @router.get("/runs/{run_id}/telemetry", responses={
@@ -87,8 +96,8 @@ def stop_run(run_id: RunIdDep, manager: ManagerDep, _auth: AuthDep) -> dict:
           "content": {"application/json": {"schema": {"type": "array", "items": {"type": "object"}}}}},
     **ERRORS})
 def telemetry(run_id: RunIdDep, manager: ManagerDep,
-              since: Annotated[int, Query(ge=0, le=2**62, description="first step t")] = 0,
-              limit: Annotated[int, Query(ge=1, le=100_000, description=f"at most this many (pages of at most {MAX_PAGE})")] = 1000,
+              since: Annotated[int, Query(ge=0, le=MAX_STEP_INDEX, description="first step t")] = 0,
+              limit: Annotated[int, Query(ge=1, le=MAX_TELEMETRY_LIMIT, description=f"at most this many (pages of at most {MAX_PAGE})")] = 1000,
               ) -> Response:
     """Step records t = since .. since+limit-1 that exist. `X-Next-Since` says where the next page starts."""
     lines = manager.telemetry_json(run_id, since, min(limit, MAX_PAGE))
@@ -108,8 +117,9 @@ def _sse(event: str, data: str, id: str | None = None) -> bytes:
     200: {"description": "Server-Sent Events: `state`, `step` (id = t) and `shift`",
           "content": {"text/event-stream": {"schema": {"type": "string"}}}}, **ERRORS})
 async def stream(run_id: RunIdDep, manager: ManagerDep,
-                 since: Annotated[int | None, Query(ge=0, le=2**62, description="replay the records from this step first")] = None,
-                 last_event_id: Annotated[str | None, Header(max_length=30)] = None,
+                 since: Annotated[int | None, Query(ge=0, le=MAX_STEP_INDEX,
+                                                    description="replay the records from this step first")] = None,
+                 last_event_id: Annotated[str | None, Header(max_length=MAX_LAST_EVENT_ID)] = None,
                  ) -> EventSourceResponse:
     """Server-Sent Events: `state` (first, and on every change), `step` (one record per step, id = t)
     and `shift` (those injected before the client connected come first, with `"replayed": true`).
@@ -137,7 +147,7 @@ async def _events(manager, run_id: str, since: int | None) -> AsyncIterator[byte
             q.get_nowait()
         q.put_nowait(item)
 
-    def on_event(event: str, data: dict) -> None:   # worker thread: cheap, hands over to the event loop
+    def on_event(event: str, data: Any) -> None:   # worker thread: cheap, hands over to the event loop
         loop.call_soon_threadsafe(put, (event, data))
 
     try:
@@ -173,12 +183,12 @@ async def _events(manager, run_id: str, since: int | None) -> AsyncIterator[byte
             except TimeoutError:
                 yield b": ping\n\n"
                 continue
-            if event == "step":
-                t = data["t"]
+            if isinstance(data, StepEvent):
+                t = data.record.t
                 if t <= last_t:
                     continue
                 last_t = t
-                yield _sse("step", getattr(data, "json", None) or encode(data), str(t))
+                yield _sse("step", data.json, str(t))
             elif event == "shift" and seen_shifts > 0 and data in info["shifts"]:
                 seen_shifts -= 1     # already sent above (it arrived between subscribe and get)
             else:

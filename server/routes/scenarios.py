@@ -2,7 +2,7 @@ from __future__ import annotations
 
 from fastapi import APIRouter
 
-from cfdash.core.scenario import SCENARIOS
+from cfdash.core import registry
 
 from ..schemas import ScenarioInfo
 
@@ -13,7 +13,7 @@ router = APIRouter(tags=["scenarios"])
 def scenarios() -> list[dict]:
     """The registered scenarios, each with its full SPEC section-2 object."""
     out = []
-    for name, make in SCENARIOS.items():
-        sc = make()
+    for name in registry.scenario_names():
+        sc = registry.get_scenario(name)
         out.append({"name": name, "description": sc.description, "steps": sc.steps, "spec": sc.to_dict()})
     return out

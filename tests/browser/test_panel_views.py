@@ -2,23 +2,25 @@
 
 from __future__ import annotations
 
+import msgspec
 import numpy as np
 import pytest
 
-from cfdash.core.loop import ClosedLoop
-from cfdash.core.scenario import get_scenario, parse_shift
+from cfdash.core.records import StepRecord
+from cfdash.core.registry import get_scenario, make_loop
+from cfdash.core.scenario import parse_shift
 from server import panel_views as pv
-from server.panel import PRESETS, _newest_primary, custom_shift
+from server.panel import PRESET_LABELS, PRESETS, _newest_primary, custom_shift
 
 
 @pytest.fixture(scope="module")
-def records() -> list[dict]:
-    loop = ClosedLoop(get_scenario("abrupt").with_steps(60), "cf", "linear", 0, sinks=[lambda r: None])
+def records() -> list[StepRecord]:
+    loop = make_loop(get_scenario("abrupt").with_steps(60), "cf", "linear", 0, sinks=[lambda r: None])
     return [loop.step() for _ in range(60)]
 
 
-def test_chart_data_matches_records_and_marks_shift(records: list[dict]) -> None:
-    base = {r["t"]: {**r, "x": [r["x"][0] + 1.0, r["x"][1]]} for r in records[10:]}
+def test_chart_data_matches_records_and_marks_shift(records: list[StepRecord]) -> None:
+    base = {r.t: msgspec.structs.replace(r, x=[r.x[0] + 1.0, r.x[1]]) for r in records[10:]}
     for ch in pv.CHARTS:
         cfg = pv.uplot_config(ch, compare=True)
         data = pv.chart_data(ch, records, base, shift_times=[25, 500])
@@ -29,11 +31,11 @@ def test_chart_data_matches_records_and_marks_shift(records: list[dict]) -> None
         assert mark[25] == 1.0 and np.sum(mark == 1.0) == 1 and np.all(mark[mark != 1.0] == -1.0)
     x1 = pv.chart_data(pv.CHARTS[0], records, base, [])
     labels = [ln.label for ln in pv.CHARTS[0].lines]
-    np.testing.assert_allclose(x1[1 + labels.index("x1")], [r["x"][0] for r in records])
-    np.testing.assert_allclose(x1[1 + labels.index("r")], [r["r"] for r in records])
+    np.testing.assert_allclose(x1[1 + labels.index("x1")], [r.x[0] for r in records])
+    np.testing.assert_allclose(x1[1 + labels.index("r")], [r.r for r in records])
     b = x1[1 + labels.index("x1 baseline")]
     assert np.all(np.isnan(b[:10])), "baseline steps that do not exist are gaps"
-    np.testing.assert_allclose(b[10:], [r["x"][0] + 1.0 for r in records[10:]])
+    np.testing.assert_allclose(b[10:], [r.x[0] + 1.0 for r in records[10:]])
     ch = pv.CHARTS[4]
     cfi = pv.chart_data(ch, records, None, [])
     col = {ln.label: cfi[1 + i] for i, ln in enumerate(ch.lines)}
@@ -87,3 +89,12 @@ def test_newest_primary_skips_the_baseline_half() -> None:
             {"id": "c", "state": "running", "paired_with": "b"}]
     assert _newest_primary(runs) == "b"
     assert _newest_primary(runs[:1]) == "a"
+
+
+def test_presets_are_the_paper_scenarios_own_shifts() -> None:
+    assert set(PRESETS) == {"abrupt", "obs-drift", "gradual"}
+    for name, body in PRESETS.items():
+        sh = get_scenario(name).shifts[0]
+        assert "at" not in body and parse_shift(body, "", default_at=sh.at).to_dict() == sh.to_dict()
+    assert PRESET_LABELS["obs-drift"] == "Obs drift: C += dC (exp, tau 80)"
+    assert PRESET_LABELS["abrupt"] == "Abrupt: A -> A2 (step)"

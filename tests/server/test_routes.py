@@ -4,14 +4,21 @@ from __future__ import annotations
 
 import json
 import threading
+from dataclasses import replace
 
 import pytest
 from srv_helpers import A2, wait_for
 
+from cfdash.core.scenario import parse_shift
+from server.commands import InjectShift, Pause, Resume, Stop
 from server.manager import RunManager
 from server.settings import Settings
 
 SHIFT = {"target": "A", "to": A2, "profile": "step"}
+
+
+def _shift(body: dict) -> InjectShift:
+    return InjectShift(parse_shift(body, "", default_at=0))
 
 
 def _no_constants(c):
@@ -279,12 +286,11 @@ def test_sse_replay_with_since_for_a_finished_run(client):
 
 
 def test_failed_run_is_marked_with_its_error_and_closes_its_recording(tmp_path):
-    from cfdash.core.loop import ClosedLoop
-    from server.manager import _CompositeSink
+    from cfdash.core.registry import make_loop
 
     class Boom:
         def __init__(self, run):
-            self.loop = ClosedLoop(run.scenario, "nominal", sinks=[_CompositeSink(run)])
+            self.loop = make_loop(run.spec.scenario, "nominal", sinks=[run])
             self.t = 0
             self.metrics = self.loop.metrics
 
@@ -306,7 +312,7 @@ def test_failed_run_is_marked_with_its_error_and_closes_its_recording(tmp_path):
         assert sorted(scalars_by_step(m.recording_path(rid), "/timeseries/state/x")) == list(range(25))
         assert len(m.telemetry(rid, 0, 100)) == 25
         with pytest.raises(Exception, match="failed"):
-            m.command(rid, "pause")
+            m.command(rid, Pause())
         wait_for(lambda: m.workers_alive() == 0)
     finally:
         m.shutdown()
@@ -318,7 +324,7 @@ def test_a_crashing_subscriber_never_stops_the_loop(tmp_path):
         rid = m.create({"scenario": "abrupt", "steps": None, "rate_hz": 500})[0]
         good: list[int] = []
         m.subscribe(rid, lambda e, d: (_ for _ in ()).throw(RuntimeError("bad subscriber")))
-        m.subscribe(rid, lambda e, d: good.append(d["t"]) if e == "step" else None)
+        m.subscribe(rid, lambda e, d: good.append(d.record.t) if e == "step" else None)
         wait_for(lambda: len(good) > 30)
         assert m.get(rid)["state"] == "running"
     finally:
@@ -333,13 +339,13 @@ def test_lockstep_pair_steps_together_and_shares_commands(tmp_path):
         assert m.get(main)["paired_with"] == base and m.get(base)["paired_with"] == main
         assert m.get(base)["controller"] == "nominal" and m.get(base)["seed"] == 3
         wait_for(lambda: m.get(main)["t"] > 10)
-        at = m.command(base, "shift", {"target": "A", "to": A2})["applies_at"]
-        m.command(main, "pause")
+        at = m.command(base, _shift({"target": "A", "to": A2}))["applies_at"]
+        m.command(main, Pause())
         assert m.get(base)["state"] == "paused"
         assert m.get(main)["t"] == m.get(base)["t"]
-        m.command(base, "resume")
+        m.command(base, Resume())
         wait_for(lambda: m.get(main)["t"] > at + 3)
-        m.command(main, "stop")
+        m.command(main, Stop())
         a, b = m.get(main), m.get(base)
         assert a["state"] == b["state"] == "stopped" and a["t"] == b["t"]
         assert m.telemetry(main, at, 1)[0]["shifts"][0]["at"] == at == m.telemetry(base, at, 1)[0]["shifts"][0]["at"]
@@ -379,7 +385,7 @@ def test_live_grpc_stream_binds_loopback_and_frees_its_port(tmp_path):
         assert m.get(rid)["rerun_live_url"] == f"rerun+http://127.0.0.1:{port}/proxy"
         with socket.create_connection(("127.0.0.1", port), timeout=2):
             pass
-        m.command(rid, "stop")
+        m.command(rid, Stop())
         rid2 = m.create({"scenario": "abrupt", "steps": 20})[0]     # the port went back to the pool
         assert m.get(rid2)["rerun_live_url"] == f"rerun+http://127.0.0.1:{port}/proxy"
     finally:
@@ -388,12 +394,12 @@ def test_live_grpc_stream_binds_loopback_and_frees_its_port(tmp_path):
 
 def test_demo_cycle_flips_A_back_and_forth(tmp_path):
     from server.app import demo_spec
-    spec, (_period, shifts) = demo_spec(Settings(data_dir=str(tmp_path)))
-    assert spec["scenario"] == "abrupt" and spec["controller"] == "cf" and spec["steps"] is None
-    assert spec["rate_hz"] == 20.0
+    spec, cycle = demo_spec(Settings(data_dir=str(tmp_path)))
+    assert spec.public() == {"scenario": "abrupt", "controller": "cf", "model": "linear", "seed": 0, "steps": None,
+                             "rate_hz": 20.0}
     m = RunManager(str(tmp_path), record=False)
     try:
-        rid = m.create({**spec, "rate_hz": None, "steps": 620}, cycle=(100, shifts))[0]
+        rid = m.create({**spec.public(), "rate_hz": None, "steps": 620}, cycle=replace(cycle, period=100))[0]
         wait_for(lambda: m.get(rid)["state"] == "finished", timeout=60)
         got = [(s["at"], s["to"][0][1]) for s in m.get(rid)["shifts"]]
         assert got == [(400, 0.08), (500, 0.24), (600, 0.08)]           # A1, A2, A1 after the scenario's own shift
@@ -440,10 +446,10 @@ def test_a_subscriber_may_command_its_own_run(tmp_path):
         seen: list[int] = []
 
         def on(ev, d):
-            if ev == "step" and d["t"] >= 40 and not seen:
-                seen.append(d["t"])
-                answers.append(m.command(rid, "shift", {"target": "A", "to": A2}))
-                answers.append(m.command(rid, "stop"))
+            if ev == "step" and d.record.t >= 40 and not seen:
+                seen.append(d.record.t)
+                answers.append(m.command(rid, _shift({"target": "A", "to": A2})))
+                answers.append(m.command(rid, Stop()))
 
         m.subscribe(rid, on)
         wait_for(lambda: m.get(rid)["state"] == "stopped", timeout=30)
