@@ -28,7 +28,7 @@ def one(job):
     scen, ctrl, adapt, seed = job
     sc = get_scenario(scen)
     loop = make_loop(sc, ctrl, "deep", seed, plan_in_record=False, model_factory=partial(factory, adapt=adapt))
-    ad = [loop.step()["timing"]["adapt_us"] for _ in range(sc.steps)]
+    ad = [loop.step().timing.adapt_us for _ in range(sc.steps)]
     m = loop.metrics.compute()
     return job, m["rmse_x1_pre"], m["rmse_x1_post"], m["cfi_max"], m["violations"], float(np.median(ad))
 

@@ -29,9 +29,9 @@ def closed_loop_data(seed: int, steps: int):
     xs, ys, us = [], [], []
     for _ in range(steps + 1):
         r = loop.step()
-        xs.append(r["x"])
-        ys.append(r["y"])
-        us.append(r["u"])
+        xs.append(r.x)
+        ys.append(r.y)
+        us.append(r.u)
     return np.array(xs), np.array(ys), np.array(us[:-1])
 
 

@@ -63,6 +63,7 @@ def bench_push(pushes: int) -> None:
 
 
 def bench_run_rate(seconds: float) -> None:
+    from server.commands import Stop
     from server.manager import RunManager
     from server.panel import start_panel
 
@@ -74,7 +75,7 @@ def bench_run_rate(seconds: float) -> None:
         t0, s0 = time.monotonic(), m.get(ids[0])["t"]
         time.sleep(seconds)
         rate = (m.get(ids[0])["t"] - s0) / (time.monotonic() - t0)
-        m.command(ids[0], "stop")
+        m.command(ids[0], Stop())
         if panel is not None:
             panel.stop()
         m.shutdown()

@@ -35,8 +35,8 @@ def main() -> None:
         done = threading.Event()
 
         def on(ev: str, data: dict) -> None:
-            if ev == "step" and data["t"] % every == 0:
-                samples.append((data["t"], rss_mb()))
+            if ev == "step" and data.record.t % every == 0:
+                samples.append((data.record.t, rss_mb()))
             elif ev == "state" and data["state"] in ("finished", "failed", "stopped"):
                 done.set()
 

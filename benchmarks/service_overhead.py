@@ -48,7 +48,7 @@ def served(scenario: str, controller: str, steps: int, seed: int, record: bool) 
         def on(ev: str, data: dict) -> None:
             if ev == "step":
                 stamps.append(time.perf_counter())
-                if data["t"] in (10, steps - 1):
+                if data.record.t in (10, steps - 1):
                     cpu.append(time.process_time())
             elif ev == "state" and data["state"] in ("finished", "failed", "stopped"):
                 done.set()
