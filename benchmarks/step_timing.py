@@ -18,7 +18,7 @@ from cfdash.core import get_scenario
 from cfdash.core.registry import make_loop
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-from service_common import machine  # noqa: E402
+from service_common import machine
 
 KEYS = ["filter_us", "adapt_us", "qp_build_us", "qp_solve_us", "total_us"]
 

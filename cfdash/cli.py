@@ -22,6 +22,7 @@ PLUGINS = {
     "train": ("cfdash.training.cli", "train the deep SSSM checkpoint"),
     "reproduce": ("cfdash.experiments.reproduce", "reproduce the paper's figures and claims"),
     "sweep": ("cfdash.experiments.sweep", "Monte Carlo sweeps on a local pool or Ray"),
+    "suite": ("cfdash.experiments.suite", "score cf against nominal and oracle on a folder of scenario files"),
 }
 
 
@@ -69,12 +70,12 @@ def cmd_run(args: argparse.Namespace) -> int:
     if args.json:
         print(json.dumps(res.to_dict()))
     else:
-        from .experiments.compare import _fmt
+        from .experiments.compare import fmt_value
 
         print(f"scenario {res.scenario}  controller {res.controller}  model {res.model}  seed {res.seed}  "
               f"steps {res.steps}")
         for k, v in res.metrics.items():
-            print(f"  {k:<20} {_fmt(v)}")
+            print(f"  {k:<20} {fmt_value(v)}")
     return 0
 
 

@@ -6,7 +6,6 @@ seed, so every controller meets the same noise. Results are ordered by seed what
 
 from __future__ import annotations
 
-import sys
 from collections.abc import Iterable
 from concurrent.futures import ProcessPoolExecutor
 from typing import Any
@@ -16,6 +15,7 @@ import numpy as np
 from ..core.metrics import METRIC_KEYS
 from ..core.registry import run_closed_loop
 from ..core.scenario import Scenario
+from .workers import progress_bar
 
 
 def parse_seeds(text: str) -> list[int]:
@@ -81,7 +81,7 @@ def compare(scenario: Scenario, controllers: Iterable[str], seeds: list[int], mo
     controllers = list(controllers)
     jobs = [(scenario, c, model, s, steps) for c in controllers for s in seeds]
     results: list[dict] = []
-    bar = _progress(len(jobs), "compare", progress)
+    bar = progress_bar(len(jobs), "compare", progress)
     if workers > 1:
         with ProcessPoolExecutor(max_workers=workers) as ex:
             for m in ex.map(_one, jobs):
@@ -100,19 +100,6 @@ def compare(scenario: Scenario, controllers: Iterable[str], seeds: list[int], mo
     return out
 
 
-class _NoBar:
-    def update(self, n: int) -> None: ...
-    def close(self) -> None: ...
-
-
-def _progress(total: int, desc: str, enabled: bool):
-    if not enabled:
-        return _NoBar()
-    from tqdm import tqdm
-
-    return tqdm(total=total, desc=desc, file=sys.stderr, leave=False)
-
-
 TABLE_KEYS = ["rmse_x1_pre", "rmse_x1_transient", "rmse_x1_post", "rmse_x2_post", "violations", "cfi_max",
               "cfi_mean", "surprise_peak", "recovery_steps", "qp_failures", "step_us_median"]
 
@@ -122,24 +109,24 @@ def format_table(result: dict, keys: list[str] = TABLE_KEYS) -> str:
     rows = []
     for name, e in result["controllers"].items():
         m = e["mean"]
-        rows.append([name] + [_fmt(m.get(k)) for k in keys])
+        rows.append([name] + [fmt_value(m.get(k)) for k in keys])
     widths = [max(len(h), *(len(r[i]) for r in rows)) for i, h in enumerate(head)]
-    lines = [f"scenario {result['scenario']}  model {result.get('model', 'linear')}  seeds {_seeds(result['seeds'])}",
+    lines = [f"scenario {result['scenario']}  model {result.get('model', 'linear')}  seeds {format_seeds(result['seeds'])}",
              "  ".join(h.ljust(w) for h, w in zip(head, widths)),
              "  ".join("-" * w for w in widths)]
     lines += ["  ".join(c.ljust(w) for c, w in zip(r, widths)) for r in rows]
     return "\n".join(lines)
 
 
-def _seeds(s: list[int]) -> str:
+def format_seeds(s: list[int]) -> str:
     return f"{s[0]}-{s[-1]}" if s == list(range(s[0], s[-1] + 1)) and len(s) > 1 else ",".join(map(str, s))
 
 
-def _fmt(v: Any) -> str:
+def fmt_value(v: Any) -> str:
     if v is None:
         return "-"
     if isinstance(v, list):
-        return "[" + ", ".join(_fmt(x) for x in v) + "]"
+        return "[" + ", ".join(fmt_value(x) for x in v) + "]"
     if isinstance(v, float):
         if abs(v) >= 100:
             return f"{v:.0f}"

@@ -10,17 +10,24 @@ from __future__ import annotations
 
 import os
 from collections.abc import Callable
+from typing import Any
 
 import numpy as np
 
 from ..core.scenario import Scenario
 
+# one colour per registered controller (tests/integration/test_reproduce.py checks that none is missing);
+# a controller registered by a user gets OTHER_COLOR
 COLORS = {"cf": "#1f77b4", "nominal": "#d62728", "robust": "#2ca02c", "fixed": "#9467bd",
-          "oracle": "#7f7f7f", "cf-no-ratelimit": "#ff7f0e", "cf-no-tightening": "#8c564b"}
+          "oracle": "#7f7f7f", "cf-no-ratelimit": "#ff7f0e", "cf-no-tightening": "#8c564b",
+          "cf-theorem1": "#bcbd22"}
+OTHER_COLOR = "#393b79"
 LABELS = {"cf": "CF (full)", "nominal": "nominal MPC", "robust": "robust MPC", "fixed": "fixed model",
-          "oracle": "oracle", "cf-no-ratelimit": "cf-no-ratelimit", "cf-no-tightening": "cf-no-tightening"}
+          "oracle": "oracle"}
+
+
 def _color(c: str) -> str:
-    return COLORS.get(c, "#bcbd22")
+    return COLORS.get(c, OTHER_COLOR)
 
 
 def _label(c: str) -> str:
@@ -276,8 +283,9 @@ def traced_runs() -> dict[str, set[str]]:
 
 def save_traces(path: str, traces: dict[str, Traces]) -> None:
     """All traces in one compressed .npz (keys scenario/controller/field), for redrawing without rerunning."""
-    np.savez_compressed(path, **{f"{s}/{c}/{k}": v for s, tc in traces.items() for c, tr in tc.items()
-                                 for k, v in tr.items()})
+    arrays: dict[str, Any] = {f"{s}/{c}/{k}": v for s, tc in traces.items() for c, tr in tc.items()
+                              for k, v in tr.items()}
+    np.savez_compressed(path, **arrays)
 
 
 def load_traces(path: str) -> dict[str, Traces]:

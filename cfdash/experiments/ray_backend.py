@@ -11,13 +11,7 @@ from __future__ import annotations
 from collections.abc import Callable, Sequence
 from typing import Any
 
-
-def ray_available() -> bool:
-    try:
-        import ray  # noqa: F401
-    except ImportError:
-        return False
-    return True
+from .workers import progress_bar, worker_init
 
 
 def run_jobs_ray(fn: Callable[[Any], Any], jobs: Sequence[Any], workers: int = 1, address: str | None = None,
@@ -27,8 +21,6 @@ def run_jobs_ray(fn: Callable[[Any], Any], jobs: Sequence[Any], workers: int = 1
         import ray
     except ImportError:
         raise ValueError("--backend: ray is not installed; install the extra with pip install 'cfdash[ray]'") from None
-    from .compare import _progress
-
     started = False
     if not ray.is_initialized():
         if address:
@@ -42,7 +34,7 @@ def run_jobs_ray(fn: Callable[[Any], Any], jobs: Sequence[Any], workers: int = 1
         index = {r: i for i, r in enumerate(refs)}
         out: list = [None] * len(jobs)
         pending = list(refs)
-        bar = _progress(len(jobs), desc, progress)
+        bar = progress_bar(len(jobs), desc, progress)
         try:
             while pending:
                 done, pending = ray.wait(pending, num_returns=1)
@@ -58,7 +50,5 @@ def run_jobs_ray(fn: Callable[[Any], Any], jobs: Sequence[Any], workers: int = 1
 
 
 def _call(fn: Callable[[Any], Any], job: Any) -> Any:
-    from .sweep import _worker_init
-
-    _worker_init()
+    worker_init()
     return fn(job)

@@ -91,15 +91,12 @@ def run_traced(job: tuple) -> dict:
     return {"metrics": loop.metrics.compute(), "viol": np.asarray(sink.viol, dtype=bool).T, "trace": trace}
 
 
-def run_recording(job: tuple) -> str | None:
-    """(scenario, controller, model, seed, path) -> path written, or None when RerunSink is missing."""
+def run_recording(job: tuple) -> str:
+    """(scenario, controller, model, seed, path) -> path written."""
     from ..core.registry import make_loop
+    from ..telemetry.rerun_sink import RerunSink
 
     sc, ctrl, model, seed, path = job
-    try:
-        from ..telemetry.rerun_sink import RerunSink
-    except ImportError:
-        return None
     sink = RerunSink(path, f"{sc.name}-{ctrl}-seed{seed}", sc, ctrl)
     try:
         loop = make_loop(sc, ctrl, model, seed, [sink])
@@ -210,8 +207,8 @@ def claims(agg: dict, traces: dict) -> list[dict]:
         rec = _vals(agg, scn, "cf", "recovery_steps")
         n_rec = sum(v is not None for v in rec)
         pre, post = _m(agg, scn, "cf", "rmse_x1_pre"), _m(agg, scn, "cf", "rmse_x1_post")
-        thr = recovery_threshold(pre)
-        ok = n_rec == len(rec) and post is not None and post <= thr
+        thr = None if pre is None else recovery_threshold(pre)
+        ok = n_rec == len(rec) and post is not None and thr is not None and post <= thr
         rs = [v for v in rec if v is not None]
         med = f"{np.median(rs):.0f}" if rs else "-"
         out.append(_claim("C1", "Tracking recovers after the shift (cf)", scn, "holds" if ok else "does not hold",
@@ -225,7 +222,7 @@ def claims(agg: dict, traces: dict) -> list[dict]:
             continue
         d = paired_diff_ci(_vals(agg, scn, "nominal", "rmse_x1_post"), _vals(agg, scn, "cf", "rmse_x1_post"))
         pre, post = _m(agg, scn, "nominal", "rmse_x1_pre"), _m(agg, scn, "nominal", "rmse_x1_post")
-        persistent = post is not None and post > recovery_threshold(pre)
+        persistent = post is not None and pre is not None and post > recovery_threshold(pre)
         v = "holds" if persistent and d.lo is not None and d.lo > 0 else (
             "inconclusive" if persistent and d.hi is not None and d.hi >= 0 else "does not hold")
         out.append(_claim("C2", "Nominal MPC shows a persistent tracking bias", scn, v,
@@ -482,7 +479,7 @@ def update_readme(readme: str, table: str, meta: dict) -> None:
 def main(args: argparse.Namespace) -> int:
     from ..core.registry import controller_names, get_scenario
     from . import figures
-    from .compare import _seeds, parse_seeds
+    from .compare import format_seeds, parse_seeds
     from .sweep import run_jobs, warm_models
 
     logging.basicConfig(level=logging.INFO, format="reproduce: %(message)s", stream=sys.stderr)
@@ -504,8 +501,8 @@ def main(args: argparse.Namespace) -> int:
         with open(os.path.join(out, "results.json")) as f:
             old = json.load(f)
         scenarios = {n: parse_scenario(d) for n, d in old["scenario_specs"].items()}
-        traces = figures.load_traces(os.path.join(out, "traces.npz"))
-        write_outputs(out, scenarios, old["scenarios"], traces, old["meta"], old["rrd"], args.update_readme)
+        stored = figures.load_traces(os.path.join(out, "traces.npz"))
+        write_outputs(out, scenarios, old["scenarios"], stored, old["meta"], old["rrd"], args.update_readme)
         return 0
     warm_models(list(scenarios.values()), [args.model])
     need = figures.traced_runs()
@@ -533,7 +530,7 @@ def main(args: argparse.Namespace) -> int:
     wall = time.perf_counter() - t_start
     cmd = "cfdash reproduce " + " ".join(sys.argv[2:]) if len(sys.argv) > 2 and sys.argv[1] == "reproduce" else \
         f"cfdash reproduce --out {args.out} --seeds {args.seeds} --model {args.model} --workers {args.workers}"
-    meta = {"model": args.model, "seeds": seeds, "seeds_text": _seeds(seeds), "workers": args.workers,
+    meta = {"model": args.model, "seeds": seeds, "seeds_text": format_seeds(seeds), "workers": args.workers,
             "runs": len(jobs), "wall_s": wall, "steps": args.steps, "delta": DELTA, "command": cmd,
             "generated": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
             "machine": f"{platform.machine()} {os.cpu_count()} cores, Python {platform.python_version()}"}
@@ -561,16 +558,9 @@ def write_outputs(out: str, scenarios: dict, agg: dict, traces: dict, meta: dict
 
 
 def _recordings(out: str, scenarios: dict, args: argparse.Namespace) -> dict[str, str | None]:
-    """Seed-0 cf recording per scenario; skipped with a warning when RerunSink is not available."""
-    import importlib
-
+    """Seed-0 cf recording per scenario; None for all (with a warning) when the recordings fail."""
     from .sweep import run_jobs
 
-    try:
-        importlib.import_module("cfdash.telemetry.rerun_sink")
-    except ImportError as e:
-        log.warning("Rerun recordings skipped: cfdash.telemetry.rerun_sink is not available (%s)", e)
-        return {s: None for s in scenarios}
     os.makedirs(os.path.join(out, "rrd"), exist_ok=True)
     jobs = [(sc, "cf", args.model, 0, os.path.join(out, "rrd", f"{n}-cf-seed0.rrd")) for n, sc in scenarios.items()]
     try:

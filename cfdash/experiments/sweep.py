@@ -20,8 +20,9 @@ import traceback
 from collections.abc import Callable, Sequence
 from typing import Any
 
+from .workers import progress_bar, worker_init
+
 RUN_KEYS = ("scenario", "controller", "model", "seed")
-TIMING_KEYS = ("step_us_median", "step_us_p99", "wall_s")
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -89,14 +90,6 @@ def flatten_metrics(m: dict) -> dict:
 # ----------------------------------------------------------------------------- executors
 
 
-def _worker_init() -> None:
-    # one process per core: keep BLAS / torch from oversubscribing the cores with their own threads
-    for v in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS"):
-        os.environ[v] = "1"
-    if "torch" in sys.modules:
-        sys.modules["torch"].set_num_threads(1)
-
-
 def run_jobs(fn: Callable[[Any], Any], jobs: Sequence[Any], workers: int = 1, progress: bool = True,
              desc: str = "runs", backend: str = "local", ray_address: str | None = None,
              start_method: str | None = None) -> list:
@@ -105,15 +98,13 @@ def run_jobs(fn: Callable[[Any], Any], jobs: Sequence[Any], workers: int = 1, pr
     local: in-process when workers <= 1, else a ProcessPoolExecutor (`start_method` fork or spawn; fork
     by default on Linux so the children inherit the parent's model caches). ray: see `ray_backend`.
     """
-    from .compare import _progress
-
     if backend == "ray":
         from .ray_backend import run_jobs_ray
 
         return run_jobs_ray(fn, jobs, workers=workers, address=ray_address, progress=progress, desc=desc)
     if backend != "local":
         raise ValueError(f"backend must be 'local' or 'ray', got {backend!r}")
-    bar = _progress(len(jobs), desc, progress)
+    bar = progress_bar(len(jobs), desc, progress)
     out: list = [None] * len(jobs)
     try:
         if workers <= 1 or len(jobs) <= 1:
@@ -125,7 +116,7 @@ def run_jobs(fn: Callable[[Any], Any], jobs: Sequence[Any], workers: int = 1, pr
         from concurrent.futures import ProcessPoolExecutor, as_completed
 
         ctx = mp.get_context(start_method) if start_method else None
-        with ProcessPoolExecutor(max_workers=workers, mp_context=ctx, initializer=_worker_init) as ex:
+        with ProcessPoolExecutor(max_workers=workers, mp_context=ctx, initializer=worker_init) as ex:
             futs = {ex.submit(fn, j): i for i, j in enumerate(jobs)}
             for f in as_completed(futs):
                 out[futs[f]] = f.result()

@@ -54,6 +54,7 @@ def test_bad_input_exits_2_naming_the_field(tmp_path):
     assert p.returncode == 2 and "scenario" in p.stderr
 
 
+@pytest.mark.slow  # the external checker runs the CLI many times (about 8 s)
 @pytest.mark.skipif(not CONTRACT.exists(), reason=f"external checker not found at {CONTRACT}")
 def test_external_contract_check_holds():
     p = subprocess.run([sys.executable, str(CONTRACT), "--cfdash", CFDASH], capture_output=True, text=True, timeout=900)

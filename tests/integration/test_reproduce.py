@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from cfdash.core.registry import controller_names, get_scenario, run_closed_loop
-from cfdash.experiments.figures import FIGURES, load_traces
+from cfdash.experiments.figures import COLORS, FIGURES, OTHER_COLOR, load_traces
 from cfdash.experiments.reproduce import TABLE_SCENARIOS, shorten
 from cfdash.experiments.sweep import metric_columns
 
@@ -32,6 +32,14 @@ def out(tmp_path_factory):
     return d
 
 
+def test_every_registered_controller_has_its_own_colour():
+    missing = [c for c in controller_names() if c not in COLORS]
+    assert not missing, f"figures.COLORS has no colour for {missing}"
+    used = [COLORS[c] for c in controller_names()] + [OTHER_COLOR]
+    assert len(set(used)) == len(used), "two controllers (or a user's) would share a colour"
+
+
+@pytest.mark.slow  # shares the module's reproduce run (about 20 s)
 def test_every_figure_is_a_png_with_content(out):
     import matplotlib.image as mpimg
 
@@ -43,6 +51,7 @@ def test_every_figure_is_a_png_with_content(out):
         assert img[..., :3].std() > 0.05, f"{name} looks blank"
 
 
+@pytest.mark.slow  # shares the module's reproduce run (about 20 s)
 def test_results_json_has_every_controller_and_scenario_with_cis(out):
     res = json.loads((out / "results.json").read_text())
     assert set(res["scenarios"]) == set(TABLE_SCENARIOS)
@@ -65,6 +74,7 @@ def test_results_json_has_every_controller_and_scenario_with_cis(out):
                                                                           ("obs-drift", "cf-no-tightening")}
 
 
+@pytest.mark.slow  # shares the module's reproduce run (about 20 s)
 def test_pool_results_equal_a_direct_run(out):
     """The pool, the trace sink and the aggregation change nothing: seed 1 of cf on obs-drift, rerun here."""
     res = json.loads((out / "results.json").read_text())
@@ -79,6 +89,7 @@ def test_pool_results_equal_a_direct_run(out):
     assert float(tr["cfi"][1].mean()) == pytest.approx(direct["cfi_mean"], rel=1e-5)
 
 
+@pytest.mark.slow  # shares the module's reproduce run (about 20 s)
 def test_results_md_and_readme_carry_the_claims_table(out):
     md = (out / "results.md").read_text()
     for head in ("## Claims", "## Empirical chance constraints", "## Ablations", "## Metrics"):
@@ -89,6 +100,7 @@ def test_results_md_and_readme_carry_the_claims_table(out):
     assert readme.startswith("intro\n") and readme.endswith("<!-- /section:reproduce -->\nrest\n")
 
 
+@pytest.mark.slow  # shares the module's reproduce run (about 20 s)
 def test_seed0_recordings_replay_the_cf_run(out):
     res = json.loads((out / "results.json").read_text())
     if res["rrd"]["abrupt"] is None:
@@ -113,6 +125,7 @@ def test_bad_arguments_exit_2_naming_the_option(tmp_path):
     assert p.returncode == 2 and "--seeds" in p.stderr
 
 
+@pytest.mark.slow  # shares the module's reproduce run (about 20 s)
 def test_replot_rebuilds_figures_and_tables_without_running(out):
     before = json.loads((out / "results.json").read_text())
     (out / "S1d-cfi.png").unlink()

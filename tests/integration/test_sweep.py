@@ -11,9 +11,10 @@ import pytest
 
 from cfdash.core.registry import run_closed_loop
 from cfdash.core.scenario import A1, B0, C0, load_scenario_file
-from cfdash.experiments.sweep import TIMING_KEYS, metric_columns, run_jobs, run_one
+from cfdash.experiments.sweep import metric_columns, run_jobs, run_one
 
 STEPS = 150
+TIMING_KEYS = ("step_us_median", "step_us_p99", "wall_s")  # wall-clock columns: differ between runs
 CASE = {"name": "file-case", "steps": 900, "plant": {"A": A1, "B": B0, "C": C0},
         "reference": {"kind": "square", "amplitude": 0.8, "period": 100},
         "shifts": [{"at": 50, "target": "B", "add": [[0.0], [-0.04]], "profile": "step"}]}
@@ -87,6 +88,7 @@ def test_in_process_and_pool_agree(local):
     _same_metrics(serial, pooled)
 
 
+@pytest.mark.slow  # starts a local Ray instance (about 25 s)
 def test_ray_backend_gives_identical_metrics(local, tmp_path, case_file):
     ray = pytest.importorskip("ray", reason="ray is not installed (optional extra cfdash[ray])")
     from cfdash.core.registry import get_scenario
