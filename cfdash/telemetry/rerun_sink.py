@@ -1,28 +1,36 @@
 """The Rerun recording of one run: every rerun-sdk call of the project lives in this module.
 
-One `RecordingStream` per run (application id ``cfdash``, recording id = the run id) writes a file
+One `RecordingStream` per run (application id ``cfdash``, recording id = the run id; a CLI or Python
+run's is `recording_id(scenario, controller, model, seed)`, so runs that differ in any of them never
+collide in one viewer or catalog) writes a file
 ``<path>`` and, optionally, serves it live over gRPC on 127.0.0.1. Time is the sequence timeline
 ``step`` (the record's ``t``). Step records are buffered and sent as columns (`send_columns`) every
 `flush_every` steps or `flush_sec` seconds, whichever comes first: logging one row at a time costs
 tens of microseconds per entity and step; a column send costs ~0.3 ms per entity and *batch*,
 so the series are grouped into few entities (several series each) and batches are large.
 
-Entity layout (SPEC section 7) and the default blueprint built from it:
+Entity layout (SPEC section 7) and the default blueprint built from it, one scale per view:
 
     /timeseries/state/x                    Scalars x1, x2 (true state)    view "state vs reference"
     /timeseries/state/reference_estimate   Scalars r, x1 estimate, x2 estimate
     /timeseries/input/u                    Scalars u, +u_max, -u_max      view "input vs bounds"
-    /timeseries/surprise/values            raw, normalised, smoothed surprise, alpha, eta
-                                                                          view "surprise and alpha"
-    /timeseries/cfi/values                 CFI, drift                     view "CFI"
     /timeseries/tightening/values          beta x1, beta x2, tightened x1 max, x2 max   view "tightening"
-    /timeseries/qp/values                  QP iterations, solved (0/1), fallback, violation
-    /timeseries/qp/timing_us               filter, adapt, QP build, QP solve, total (us)
+    /timeseries/surprise/values            raw, normalised, smoothed surprise (nats)    view "surprise"
+    /timeseries/step_size/values           alpha, eta                     view "step size"
+    /timeseries/cfi/values                 CFI (0..1)                     view "CFI"
+    /timeseries/drift/values               drift ||theta[t+1] - theta[t]||              view "drift"
+    /timeseries/hypothesis/<name>          P(name | data), one per hypothesis           view "hypothesis"
+    /timeseries/qp/values                  QP iterations                  view "QP iterations"
+    /timeseries/flags/values               QP solved, fallback, violation (0/1)         view "flags"
+    /timeseries/timing/us                  filter, adapt, QP build, QP solve, total     view "timing (us)"
     /phase/box                 LineStrips2D, static: the constraint box |x_i| <= x_max_i
     /phase/tight_box           LineStrips2D per step: the tightened box x_max - beta[0]
     /phase/state               Points2D per step: the true state (x1, x2)
     /phase/plan                LineStrips2D per step: the predicted plan over the horizon
     /events/shifts             TextLog per shift, at the step it applies
+    /events/hypothesis         TextLog per change of the adapted hypothesis
+    /records                   AnyValues `record`: the step record's JSON (without the plan), one row per
+                               step: what `cfdash export run.rrd` reads back (`cfdash.tables`)
 
 `close()` sends what is buffered, flushes and disconnects, which writes the file's footer. It is
 idempotent, so the run manager may call it at the end of a run and again at service shutdown.
@@ -36,29 +44,41 @@ import threading
 import time
 from typing import Any
 
+import msgspec
 import numpy as np
 import rerun as rr
 import rerun.blueprint as rrb
 
 from cfdash.core.scenario import Scenario
 
-from ..core.records import TIMING_FIELDS, StepRecord
+from ..core.records import TIMING_FIELDS, StepRecord, encode_record
 
 APP_ID = "cfdash"
 TIMELINE = "step"
 
-# name -> (entity, number of columns, extractor(record) -> list of floats)
+RECORDS_ENTITY = "/records"        # cfdash.tables.RRD_RECORDS_ENTITY reads it back
+HYPOTHESIS_ROOT = "/timeseries/hypothesis"
+
+
+def recording_id(scenario: str, controller: str, model: str, seed: int) -> str:
+    """The recording id of a run outside the server: unique per scenario, controller, model and seed."""
+    return f"{scenario}-{controller}-{model}-seed{seed}"
+
+
+# name -> (entity, series names); `_row` lists the values in this order
 _SERIES: dict[str, tuple[str, list[str]]] = {
     "x": ("/timeseries/state/x", ["x1", "x2"]),
     "ref_est": ("/timeseries/state/reference_estimate", ["r (x1 reference)", "x1 estimate", "x2 estimate"]),
     "u": ("/timeseries/input/u", ["u", "+u_max", "-u_max"]),
-    "surprise": ("/timeseries/surprise/values",
-                 ["surprise (raw)", "surprise (normalised)", "surprise (smoothed)", "alpha", "eta"]),
-    "cfi": ("/timeseries/cfi/values", ["CFI", "drift"]),
+    "surprise": ("/timeseries/surprise/values", ["surprise (raw)", "surprise (normalised)", "surprise (smoothed)"]),
+    "step_size": ("/timeseries/step_size/values", ["alpha", "eta"]),
+    "cfi": ("/timeseries/cfi/values", ["CFI"]),
+    "drift": ("/timeseries/drift/values", ["drift"]),
     "tightening": ("/timeseries/tightening/values",
                    ["beta x1", "beta x2", "tightened x1 max", "tightened x2 max"]),
-    "qp": ("/timeseries/qp/values", ["QP iterations", "QP solved", "fallback", "violation"]),
-    "timing": ("/timeseries/qp/timing_us", ["filter us", "adapt us", "qp build us", "qp solve us", "total us"]),
+    "qp": ("/timeseries/qp/values", ["QP iterations"]),
+    "flags": ("/timeseries/flags/values", ["QP solved", "fallback", "violation"]),
+    "timing": ("/timeseries/timing/us", ["filter us", "adapt us", "qp build us", "qp solve us", "total us"]),
 }
 _COLORS = [(31, 119, 180), (255, 127, 14), (44, 160, 44), (214, 39, 40), (148, 103, 189)]
 
@@ -82,27 +102,37 @@ def _row(rec: StepRecord) -> list[float]:
             1.0 if rec.violation else 0.0, *(getattr(tm, k) for k in TIMING_FIELDS)]
 
 
+def _hyp_entity(name: str) -> str:
+    return f"{HYPOTHESIS_ROOT}/{rr.escape_entity_path_part(name)}"
+
+
 def _box(xm: np.ndarray) -> np.ndarray:
     a, b = float(xm[0]), float(xm[1])
     return np.array([[-a, -b], [a, -b], [a, b], [-a, b], [-a, -b]], dtype=np.float32)
 
 
 def default_blueprint() -> rrb.Blueprint:
-    """SPEC section 7: five time-series views and the 2-D phase plane, plus the shift log."""
-    ts = [
-        rrb.TimeSeriesView(origin="/timeseries/state", name="state vs reference"),
-        rrb.TimeSeriesView(origin="/timeseries/input", name="input vs bounds"),
-        rrb.TimeSeriesView(origin="/timeseries/surprise", name="surprise and alpha"),
-        rrb.TimeSeriesView(origin="/timeseries/cfi", name="CFI"),
-        rrb.TimeSeriesView(origin="/timeseries/tightening", name="tightening"),
+    """SPEC section 7: time-series views, one scale each (states, input, tightening margins, surprise
+    in nats, step sizes, CFI, drift, hypothesis probabilities, QP iterations, 0/1 flags, microseconds),
+    the 2-D phase plane, and the event log (shifts, hypothesis changes)."""
+    ts = lambda origin, name: rrb.TimeSeriesView(origin=origin, name=name)
+    left = [
+        ts("/timeseries/state", "state vs reference"),
+        ts("/timeseries/input", "input vs bounds"),
+        ts("/timeseries/tightening", "tightening"),
+        ts("/timeseries/surprise", "surprise"),
+        ts("/timeseries/step_size", "step size (alpha, eta)"),
     ]
     return rrb.Blueprint(
         rrb.Horizontal(
-            rrb.Vertical(*ts),
+            rrb.Vertical(*left),
             rrb.Vertical(rrb.Spatial2DView(origin="/phase", name="phase plane"),
-                         rrb.TimeSeriesView(origin="/timeseries/qp", name="QP and timing"),
-                         rrb.TextLogView(origin="/events", name="shifts"),
-                         row_shares=[3, 1, 1]),
+                         rrb.Tabs(ts("/timeseries/cfi", "CFI"), ts(HYPOTHESIS_ROOT, "hypothesis"),
+                                  ts("/timeseries/drift", "drift")),
+                         rrb.Tabs(ts("/timeseries/qp", "QP iterations"), ts("/timeseries/flags", "flags"),
+                                  ts("/timeseries/timing", "timing (us)")),
+                         rrb.TextLogView(origin="/events", name="events"),
+                         row_shares=[3, 2, 2, 1]),
             column_shares=[3, 2]),
         collapse_panels=True)
 
@@ -145,6 +175,11 @@ class RerunSink:
         self._plans: np.ndarray | None = None     # (flush_every, N + 1, 2), sized by the first plan
         self._last_send = time.monotonic()
         self._n_steps = 0
+        # the step records (JSON, no plan) for /records, their hypothesis scores, the hypotheses seen
+        self._json: list[str] = []
+        self._scores: list[dict[str, float] | None] = []
+        self._hyp_names: list[str] = []
+        self._hyp_last: str | None = None
         rec = rr.RecordingStream(APP_ID, recording_id=run_id, make_default=False, make_thread_default=False)
         sinks: list[Any] = [rr.FileSink(path)]
         if live_grpc_port is not None:
@@ -193,6 +228,16 @@ class RerunSink:
                 P[1:] = xp
             else:
                 P[1:] = P[0]
+            self._json.append(encode_record(msgspec.structs.replace(record, plan=None)).decode())
+            self._scores.append(record.hypothesis_scores)
+            if record.hypothesis != self._hyp_last:
+                if record.hypothesis is not None and (self._hyp_last is not None or record.hypothesis != "none"):
+                    self._rec.set_time(TIMELINE, sequence=record.t)
+                    self._rec.log("/events/hypothesis", rr.TextLog(
+                        f"step {record.t}: hypothesis {self._hyp_last} -> {record.hypothesis}",
+                        level=rr.TextLogLevel.INFO))
+                    self._rec.reset_time()
+                self._hyp_last = record.hypothesis
             self._n += 1
             self._n_steps += 1
             if self._n >= self.flush_every or time.monotonic() - self._last_send >= self.flush_sec:
@@ -247,8 +292,28 @@ class RerunSink:
         if self._plans is not None:
             rec.send_columns("/phase/plan", indexes=idx,
                              columns=rr.LineStrips2D.columns(strips=self._plans[:n].copy()).partition(lengths=ones))
+        self._send_hypotheses_locked(idx)
+        rec.send_columns(RECORDS_ENTITY, indexes=idx, columns=rr.AnyValues.columns(record=self._json))
+        self._json = []
+        self._scores = []
         self._n = 0
         self._last_send = time.monotonic()
+
+    def _send_hypotheses_locked(self, idx: list) -> None:
+        """P(hypothesis) series, one entity per hypothesis seen so far (0 where a step does not list it)."""
+        scores = self._scores
+        if all(s is None for s in scores):
+            return
+        for s in scores:
+            for name in s or ():
+                if name not in self._hyp_names:
+                    self._hyp_names.append(name)
+                    self._rec.log(_hyp_entity(name), rr.SeriesLines(
+                        colors=[_COLORS[(len(self._hyp_names) - 1) % len(_COLORS)]], names=[f"P({name})"],
+                        widths=[1.5]), static=True)
+        for name in self._hyp_names:
+            v = np.array([(s or {}).get(name, 0.0) if s is not None else math.nan for s in scores])
+            self._rec.send_columns(_hyp_entity(name), indexes=idx, columns=rr.Scalars.columns(scalars=v))
 
     def flush(self) -> None:
         """Send the buffered steps now (the file is written by Rerun's own batcher shortly after)."""

@@ -6,6 +6,7 @@ import os
 import subprocess
 import sys
 
+import msgspec
 from srv_rrd_read import entity_steps, scalars_by_step, text_logs
 
 from cfdash.core.registry import get_scenario, make_loop
@@ -46,8 +47,25 @@ def test_recording_round_trips_every_step_and_the_shift(tmp_path):
     tight = scalars_by_step(path, "/timeseries/tightening/values")
     assert all(tight[r.t] == r.beta + r.bounds.x_tight for r in recs)
     sur = scalars_by_step(path, "/timeseries/surprise/values")
-    assert all(sur[r.t] == [r.surprise, r.surprise_norm, r.surprise_smoothed, r.alpha, r.eta]
-               for r in recs)
+    assert all(sur[r.t] == [r.surprise, r.surprise_norm, r.surprise_smoothed] for r in recs)
+    step = scalars_by_step(path, "/timeseries/step_size/values")    # alpha on its own scale
+    assert all(step[r.t] == [r.alpha, r.eta] for r in recs)
+    drift = scalars_by_step(path, "/timeseries/drift/values")
+    assert [drift[r.t][0] for r in recs] == [r.drift for r in recs]
+    iters = scalars_by_step(path, "/timeseries/qp/values")          # iterations apart from microseconds
+    assert all(iters[r.t] == [float(r.qp_iters)] for r in recs)
+    us = scalars_by_step(path, "/timeseries/timing/us")
+    assert all(us[r.t][-1] == r.timing.total_us for r in recs)
+    names = {n for r in recs for n in (r.hypothesis_scores or {})}
+    assert names, "cf lists its hypotheses"
+    for n in names:
+        p_n = scalars_by_step(path, f"/timeseries/hypothesis/{n}")
+        assert sorted(p_n) == list(range(150)), n
+        assert all(p_n[r.t] == [(r.hypothesis_scores or {}).get(n, 0.0)] for r in recs)
+    changes = [(a.hypothesis, b.hypothesis) for a, b in zip(recs, recs[1:]) if a.hypothesis != b.hypothesis]
+    assert len(text_logs(path, "/events/hypothesis")) == len(changes)
+    from cfdash.tables import read_records
+    assert read_records(path) == [msgspec.structs.replace(r, plan=None) for r in recs]   # /records round trip
     steps = entity_steps(path)
     for ent in ("/phase/state", "/phase/plan", "/phase/tight_box", "/timeseries/tightening/values"):
         assert steps[ent] == set(range(150)), ent
