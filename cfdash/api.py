@@ -61,9 +61,11 @@ class Run:
     metrics: dict[str, Any]
     records: list[StepRecord] = field(repr=False)
 
-    @property
-    def steps(self) -> int:
-        return len(self.records)
+    steps: int = 0
+
+    def _need_records(self) -> None:
+        if len(self.records) != self.steps:
+            raise ValueError("records: this run kept no records (simulate(..., keep_records=False))")
 
     def to_dict(self) -> dict[str, Any]:
         """What `cfdash run --json` prints."""
@@ -75,12 +77,14 @@ class Run:
         `plan_x`: (T, N, 2), ...; see `cfdash.tables.record_arrays`)."""
         from .tables import record_arrays
 
+        self._need_records()
         return record_arrays(self.records)
 
     def to_arrow(self, plan: bool = False) -> pyarrow.Table:
         """The flat table (columns in docs/tables.md); `plan=True` adds the plan columns."""
         from .tables import to_arrow
 
+        self._need_records()
         return to_arrow(self.records, plan=plan)
 
     def to_pandas(self, plan: bool = False) -> pandas.DataFrame:
@@ -106,6 +110,7 @@ class Run:
         """The records as JSON lines, the format of a server run's telemetry file."""
         from .tables import write_records
 
+        self._need_records()
         write_records(self.records, _suffixed(path, ".jsonl"))
 
 
@@ -120,8 +125,9 @@ class _Collector:
     """Keeps every record, tagged with the scenario's shifts at the step they apply, and passes the
     tagged record on to the downstream sinks."""
 
-    def __init__(self, scenario: Scenario, sinks: Iterable[Sink]):
+    def __init__(self, scenario: Scenario, sinks: Iterable[Sink], keep: bool = True):
         self.records: list[StepRecord] = []
+        self.keep = keep
         self.sinks = list(sinks)
         self._due: dict[int, list[dict[str, Any]]] = {}
         for s in scenario.shifts:
@@ -130,7 +136,8 @@ class _Collector:
     def __call__(self, rec: StepRecord) -> None:
         if rec.t in self._due:
             rec = rec.with_shifts(self._due[rec.t])
-        self.records.append(rec)
+        if self.keep:
+            self.records.append(rec)
         for s in self.sinks:
             s(rec)
 
@@ -144,7 +151,7 @@ def recording_id(scenario: str, controller: str, model: str, seed: int) -> str:
 
 def simulate(scenario: ScenarioLike = "abrupt", controller: str = "cf", model: str = "linear", seed: int = 0,
              steps: int | None = None, *, rrd: str | os.PathLike | None = None, plan: bool = True,
-             sinks: Iterable[Sink] = ()) -> Run:
+             sinks: Iterable[Sink] = (), keep_records: bool = True) -> Run:
     """Run one closed loop and keep its step records.
 
     Args:
@@ -156,6 +163,7 @@ def simulate(scenario: ScenarioLike = "abrupt", controller: str = "cf", model: s
         rrd: also write a Rerun recording here.
         plan: keep the predicted plan on each record (`plan_*` columns with `to_pandas(plan=True)`).
         sinks: more callables handed each record (after the scenario's shifts are attached).
+        keep_records: False keeps no records (a very long run whose table is not needed: `records` is empty).
     """
     sc = resolve_scenario(scenario)
     if steps is not None:
@@ -172,11 +180,11 @@ def simulate(scenario: ScenarioLike = "abrupt", controller: str = "cf", model: s
         for sh in sc.shifts:    # the scenario's own shifts as text-log events, like injected ones
             rec_sink.on_shift({"t": 0, **sh.to_dict()})
         down.append(rec_sink)
-    col = _Collector(sc, down)
+    col = _Collector(sc, down, keep_records)
     try:
         loop = make_loop(sc, controller, model, seed, [col], plan_in_record=plan)
         res = loop.run()
     finally:
         if rec_sink is not None:
             rec_sink.close()
-    return Run(sc, controller, model, seed, res.metrics, col.records)
+    return Run(sc, controller, model, seed, res.metrics, col.records, res.steps)

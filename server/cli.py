@@ -30,7 +30,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="serve each run live over gRPC on 127.0.0.1, from this port up")
     p.add_argument("--rerun-web-port", type=int, default=None,
                    help="also serve the Rerun web viewer on 127.0.0.1:PORT (needs --rerun-grpc-port)")
-    p.add_argument("--log-level", default="info", choices=["debug", "info", "warning", "error"])
+    p.add_argument("--log-level", default="info", choices=["debug", "info", "warning", "error"],
+                   help="the service's log level (default info)")
 
 
 def _preflight(settings) -> str | None:

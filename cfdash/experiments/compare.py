@@ -18,6 +18,14 @@ from ..core.scenario import Scenario
 from .workers import progress_bar
 
 
+def _seed(word: str, part: str) -> int:
+    try:
+        return int(word)
+    except ValueError:
+        raise ValueError(f"--seeds: {part!r} is not a seed or a range of seeds; give integers >= 0 "
+                         "like 0-9, 0,3,5 or 0-2,7") from None
+
+
 def parse_seeds(text: str) -> list[int]:
     """'0-9' -> [0..9]; '0,3,5' -> [0, 3, 5]; '2' -> [2]; mixes like '0-2,7' work."""
     out: list[int] = []
@@ -27,12 +35,12 @@ def parse_seeds(text: str) -> list[int]:
             continue
         if "-" in part[1:]:
             a, b = part.split("-", 1) if not part.startswith("-") else (part, part)
-            lo, hi = int(a), int(b)
+            lo, hi = _seed(a, part), _seed(b, part)
             if hi < lo:
                 raise ValueError(f"--seeds: range {part!r} is empty")
             out.extend(range(lo, hi + 1))
         else:
-            out.append(int(part))
+            out.append(_seed(part, part))
     if not out:
         raise ValueError("--seeds: no seeds given")
     if any(s < 0 for s in out):

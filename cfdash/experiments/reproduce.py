@@ -51,10 +51,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--no-rrd", action="store_true", help="skip the seed-0 Rerun recordings")
     p.add_argument("--update-readme", default=None, metavar="README",
                    help="also write the claims table between the claims markers of this README")
-    # for tests: shorter runs, shifts moved to the same fraction of the run
-    p.add_argument("--steps", type=int, default=None, help=argparse.SUPPRESS)
-    # redraw the figures of an earlier run from DIR/traces.npz, without running anything
-    p.add_argument("--replot", action="store_true", help=argparse.SUPPRESS)
+    p.add_argument("--steps", type=int, default=None, metavar="N",
+                   help="shorter runs (for tests): the shifts move to the same fraction of the run; >= 30")
+    p.add_argument("--replot", action="store_true",
+                   help="run nothing: redraw the figures, tables and claims from --out's results.json and "
+                        "traces.npz of an earlier reproduce")
 
 
 # ----------------------------------------------------------------------------- runs (in workers)
@@ -498,6 +499,10 @@ def main(args: argparse.Namespace) -> int:
     if args.replot:  # recompute claims, tables and figures from DIR's stored results: no runs
         from ..core.scenario import parse_scenario
 
+        missing = [f for f in ("results.json", "traces.npz") if not os.path.isfile(os.path.join(out, f))]
+        if missing:
+            raise ValueError(f"--replot: {args.out} has no {' or '.join(missing)}; run `cfdash reproduce "
+                             f"--out {args.out}` without --replot first")
         with open(os.path.join(out, "results.json")) as f:
             old = json.load(f)
         scenarios = {n: parse_scenario(d) for n, d in old["scenario_specs"].items()}

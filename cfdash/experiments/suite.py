@@ -61,7 +61,7 @@ SAFE_MARGIN = 0.05
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--dir", default=None, help=f"folder of scenario JSON files, searched recursively "
                                                f"(default: the project's suite, {DEFAULT_DIR})")
-    p.add_argument("--model", default="linear", choices=["linear", "deep"])
+    p.add_argument("--model", default="linear", choices=["linear", "deep"], help="latent model family (default linear)")
     p.add_argument("--seeds", default="0-4", help="e.g. 0-4 or 0,3,5")
     p.add_argument("--workers", type=int, default=1, help="local processes")
     p.add_argument("--controllers", default="cf,nominal,oracle",

@@ -34,7 +34,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--seeds", default="0-9", help="e.g. 0-19 or 0,3,5")
     p.add_argument("--steps", type=int, default=None, help="override every scenario's length")
     p.add_argument("--out", required=True, help="output parquet file")
-    p.add_argument("--backend", choices=["local", "ray"], default="local")
+    p.add_argument("--backend", choices=["local", "ray"], default="local",
+                   help="local process pool (default) or a Ray cluster (pip install 'cfdash[ray]')")
     p.add_argument("--workers", type=int, default=os.cpu_count() or 1,
                    help="local processes, or Ray CPUs for a local Ray instance (default: all cores)")
     p.add_argument("--ray-address", default=None,

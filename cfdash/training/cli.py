@@ -22,7 +22,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--nz", type=int, default=d.nz, help="latent dimension")
     p.add_argument("--hidden", type=int, default=d.hidden, help="hidden width of every MLP")
     g = p.add_mutually_exclusive_group()
-    g.add_argument("--scenario", default="nominal", help="registered scenario whose base plant is used")
+    from ..core.registry import scenario_names
+
+    g.add_argument("--scenario", default="nominal", choices=scenario_names(), metavar="NAME",
+                   help=f"registered scenario whose base plant is used (default nominal): {', '.join(scenario_names())}")
     g.add_argument("--scenario-file", default=None, help="scenario JSON (SPEC section 2); its base plant")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.add_argument("--json", action="store_true", help="print the checkpoint's metadata as JSON")
