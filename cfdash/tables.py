@@ -61,17 +61,21 @@ def record_arrays(records: Sequence[StepRecord]) -> dict[str, np.ndarray]:
     """
     T = len(records)
     f64 = lambda v: np.asarray(v, dtype=np.float64)
+
+    def mat(v: list, width: int = 2) -> np.ndarray:   # (T, k); an empty run keeps the documented widths
+        return f64(v).reshape(T, -1) if T else np.zeros((0, width))
+
     out: dict[str, np.ndarray] = {
         "t": np.fromiter((r.t for r in records), dtype=np.int64, count=T),
-        "x": f64([r.x for r in records]).reshape(T, -1),
-        "y": f64([r.y for r in records]).reshape(T, -1),
+        "x": mat([r.x for r in records]),
+        "y": mat([r.y for r in records]),
         "r": f64([r.r for r in records]),
         "u": f64([r.u for r in records]),
-        "z_mean": f64([r.z_mean for r in records]).reshape(T, -1),
+        "z_mean": mat([r.z_mean for r in records], 0),
     }
     nz = out["z_mean"].shape[1]
     out["z_cov"] = f64([r.z_cov for r in records]).reshape(T, nz, nz)
-    out["x_hat"] = f64([r.x_hat for r in records]).reshape(T, -1)
+    out["x_hat"] = mat([r.x_hat for r in records])
     for k in ("surprise", "surprise_norm", "surprise_smoothed", "alpha", "eta", "cfi", "drift", "delta_norm"):
         out[k] = f64([getattr(r, k) for r in records])
     out["hypothesis"] = np.array([r.hypothesis for r in records], dtype=object)
@@ -79,10 +83,10 @@ def record_arrays(records: Sequence[StepRecord]) -> dict[str, np.ndarray]:
     for n in names:
         out[score_column(n)] = f64([(r.hypothesis_scores or {}).get(n, 0.0) if r.hypothesis_scores is not None
                                     else math.nan for r in records])
-    out["beta"] = f64([r.beta for r in records]).reshape(T, -1)
-    out["x_max"] = f64([r.bounds.x_max for r in records]).reshape(T, -1)
+    out["beta"] = mat([r.beta for r in records])
+    out["x_max"] = mat([r.bounds.x_max for r in records])
     out["u_max"] = f64([r.bounds.u_max for r in records])
-    out["x_tight"] = f64([r.bounds.x_tight for r in records]).reshape(T, -1)
+    out["x_tight"] = mat([r.bounds.x_tight for r in records])
     out["violation"] = np.array([r.violation for r in records], dtype=bool)
     out["qp_status"] = np.array([r.qp_status for r in records], dtype=object)
     out["qp_iters"] = np.fromiter((r.qp_iters for r in records), dtype=np.int64, count=T)

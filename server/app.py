@@ -33,7 +33,7 @@ from cfdash.core.scenario import A1, A2, ScenarioError, parse_shift
 
 from .errors import ConflictError, RunLimitError, UnknownRun
 from .manager import RunManager
-from .routes import controllers, health, runs, scenarios
+from .routes import controllers, health, runs, scenarios, tables
 from .schemas import field_path
 from .settings import Settings
 from .worker import Cycle
@@ -206,7 +206,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
                   description="Live CF-DeepSSSM runs: start, shift, watch, record (SPEC section 6).")
     app.state.settings = settings
     install_error_handlers(app)
-    for r in (health.router, scenarios.router, controllers.router, runs.router):
+    for r in (health.router, scenarios.router, controllers.router, runs.router, tables.router):
         app.include_router(r)
 
     static = find_static_dir()
