@@ -32,16 +32,20 @@ def run_files(data_dir: str, run_id: str) -> RunFiles:
                     summary=os.path.join(data_dir, f"{run_id}.json"))
 
 
-def write_summary(run: Run, state: str | None = None) -> None:
-    """<id>.json: the run's summary (as GET /runs/{id}, last metrics) and its scenario object."""
+def write_summary(run: Run, state: str | None = None, strict: bool = False) -> None:
+    """<id>.json: the run's summary (as GET /runs/{id}, last metrics) and its scenario object.
+    `strict`: raise what went wrong (creating a run); otherwise it is logged (a run going on)."""
     path = run.files.summary
     try:
+        data = encode({**run.summary(with_metrics=False), "state": state or run.state,
+                       "scenario_spec": run.scenario_spec})
         tmp = path + ".tmp"
         with open(tmp, "w") as f:
-            f.write(encode({**run.summary(with_metrics=False), "state": state or run.state,
-                            "scenario_spec": run.scenario_spec}))
+            f.write(data)
         os.replace(tmp, path)
-    except OSError:
+    except (OSError, ValueError):
+        if strict:
+            raise
         log.exception("run %s: could not write %s", run.id, path)
 
 

@@ -118,7 +118,7 @@ class RunManager:
         run.grpc_port = port
         run.live_url = run.recorder.live_url
 
-    def _close_files(self, run: Run, state: str | None = None) -> None:
+    def _close_files(self, run: Run, state: str | None = None, write_summary: bool = True) -> None:
         """Close the recording (footer), the telemetry file, write the summary. Idempotent."""
         rec, run.recorder = run.recorder, None
         if rec is not None:
@@ -131,7 +131,8 @@ class RunManager:
             with self._lock:
                 self._free_ports.append(run.grpc_port)
             run.grpc_port = None
-        archive.write_summary(run, state)
+        if write_summary:
+            archive.write_summary(run, state)
 
     def _worker_done(self, w: Worker) -> None:
         with self._lock:
@@ -173,25 +174,43 @@ class RunManager:
             if self._active() + len(specs) > self.max_runs:
                 raise RunLimitError(f"limit reached: {self._active()} of {self.max_runs} runs active; "
                                     "stop one (POST /runs/{id}/stop) and retry")
+            # Everything that can fail (files, the summary, the thread) happens before the run is
+            # registered: a refused run leaves nothing behind, holds no slot, lists nowhere.
             runs: list[Run] = []
             try:
                 for s in specs:
                     r = self._new_run(s)
                     runs.append(r)
                     self._open_recorder(r)
-            except Exception:
+                if len(runs) == 2:
+                    runs[0].paired_with, runs[1].paired_with = runs[1].id, runs[0].id
                 for r in runs:
-                    self._close_files(r)
+                    archive.write_summary(r, strict=True)
+                w = Worker(runs, self._loop_factory, cycle, close_files=self._close_files,
+                           on_exit=self._worker_done)
+                for r in runs:
+                    self._runs[r.id] = r
+                    self._workers[r.id] = w
+                w.start()
+            except BaseException:
+                for r in runs:
+                    self._runs.pop(r.id, None)
+                    self._workers.pop(r.id, None)
+                    self._discard(r)
                 raise
-            if len(runs) == 2:
-                runs[0].paired_with, runs[1].paired_with = runs[1].id, runs[0].id
-            w = Worker(runs, self._loop_factory, cycle, close_files=self._close_files, on_exit=self._worker_done)
-            for r in runs:
-                self._runs[r.id] = r
-                self._workers[r.id] = w
-                archive.write_summary(r)
-            w.start()
         return [r.id for r in runs]
+
+    def _discard(self, run: Run) -> None:
+        """Undo a run that never started: close and remove its files."""
+        try:
+            self._close_files(run, write_summary=False)
+        except Exception:
+            log.exception("run %s: closing the files of a refused run failed", run.id)
+        for path in (run.files.telemetry, run.files.recording, run.files.summary):
+            try:
+                os.remove(path)
+            except OSError:
+                pass
 
     def list(self) -> builtins.list[dict]:
         """All runs kept in memory, oldest first (metrics: the last computed, may be null)."""
@@ -301,7 +320,8 @@ class RunManager:
             w.request_stop()
         deadline = time.monotonic() + timeout
         for w in workers:
-            w.join(max(0.0, deadline - time.monotonic()))
+            if w.ident is not None:   # started (a refused run's worker never is, and is never listed)
+                w.join(max(0.0, deadline - time.monotonic()))
         with self._lock:
             runs = list(self._runs.values())
         for r in runs:

@@ -12,7 +12,8 @@ from __future__ import annotations
 from collections.abc import Collection, Mapping
 from typing import Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationError
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+from pydantic_core import InitErrorDetails, PydanticCustomError
 
 from cfdash.core import registry
 from cfdash.core.records import RunSpec
@@ -23,10 +24,51 @@ from . import limits
 RunState = Literal["running", "paused", "finished", "stopped", "failed"]
 
 
-class RunCreate(BaseModel):
-    """POST /runs. `steps` omitted: the scenario's length; null: until stopped. `rate_hz` null: as fast as it can."""
+def _unencodable(value: Any, loc: tuple = ()) -> tuple | None:
+    """The location of the first string (key or value) that is not valid Unicode text (a lone
+    UTF-16 surrogate such as "\\ud800", which JSON can carry and no file or response can encode)."""
+    if isinstance(value, str):
+        if not value.isascii():
+            try:
+                value.encode("utf-8")
+            except UnicodeEncodeError:
+                return loc
+        return None
+    if isinstance(value, Mapping):
+        for k, v in value.items():
+            bad = _unencodable(k, loc + (k,)) if isinstance(k, str) else None
+            if bad is not None:
+                return loc + ("<key>",)
+            bad = _unencodable(v, loc + (k,))
+            if bad is not None:
+                return bad
+    elif isinstance(value, (list, tuple)):
+        for i, v in enumerate(value):
+            bad = _unencodable(v, loc + (i,))
+            if bad is not None:
+                return bad
+    return None
+
+
+class Body(BaseModel):
+    """A request body: unknown keys refused, and every string (in nested objects too) valid text."""
 
     model_config = ConfigDict(extra="forbid")
+
+    @model_validator(mode="before")
+    @classmethod
+    def _text_only(cls, data: Any) -> Any:
+        loc = _unencodable(data)
+        if loc is not None:
+            raise ValidationError.from_exception_data(cls.__name__, [InitErrorDetails(
+                type=PydanticCustomError("string_unicode", "must be valid Unicode text (no lone surrogates)"),
+                loc=loc, input="")])
+        return data
+
+
+class RunCreate(Body):
+    """POST /runs. `steps` omitted: the scenario's length; null: until stopped. `rate_hz` null: as fast as it can."""
+
     scenario: str | None = Field(None, description="a registered scenario name (GET /scenarios)",
                                  max_length=limits.MAX_SCENARIO_NAME)
     scenario_spec: dict[str, Any] | None = Field(None, description="a scenario object (SPEC section 2)")
@@ -99,10 +141,9 @@ def field_path(loc: tuple) -> str:
     return out or ".".join(str(p) for p in loc)
 
 
-class ShiftCreate(BaseModel):
+class ShiftCreate(Body):
     """POST /runs/{id}/shifts: a shift of SPEC section 2; `at` omitted or null: the next step."""
 
-    model_config = ConfigDict(extra="forbid")
     at: int | None = Field(None, ge=0, le=limits.MAX_STEP_INDEX)
     target: str = Field(..., description="A, B or C", max_length=limits.MAX_SHIFT_WORD)
     to: list[list[float]] | None = Field(None, description="the final matrix")

@@ -1,0 +1,58 @@
+"""Faults and hostile input, in process (TestClient with its lifespan, real manager, real files).
+
+Each test here was written against the code before its fix and failed there (issue 11); the item
+number is in the test's docstring. The real-server versions are in test_faults_e2e.py.
+"""
+
+from __future__ import annotations
+
+import json
+
+from srv_helpers import wait_for
+
+PLANT = {"A": [[0.97, 0.08], [-0.12, 0.96]], "B": [[0.05], [0.1]], "C": [[1, 0], [0, 1]]}
+
+
+def _raw(c, path, text: str, **kw):
+    return c.post(path, content=text.encode("utf-8"), headers={"content-type": "application/json", **kw})
+
+
+def test_lone_surrogate_registers_no_run_and_holds_no_slot(make_client):
+    """Item 1: a name with a lone UTF-16 surrogate is refused (422 naming the field) before any run
+    exists: GET /runs keeps working, no slot is held, shutdown is clean."""
+    c = make_client(max_runs=2)
+    spec = json.dumps({"name": "X", "steps": 20, "plant": PLANT}).replace('"X"', '"\\ud800"')
+    for _ in range(2):
+        r = _raw(c, "/runs", '{"scenario_spec": ' + spec + "}")
+        assert r.status_code == 422, r.text
+        assert r.json()["field"] == "scenario_spec.name", r.json()
+    r = _raw(c, "/runs", '{"scenario": "\\ud800"}')
+    assert r.status_code == 422 and r.json()["field"] == "scenario", r.text
+    assert c.get("/runs").status_code == 200 and c.get("/runs").json() == []
+    assert c.get("/health").json()["active"] == 0
+    ok = c.post("/runs", json={"scenario": "nominal", "controller": "nominal", "steps": 20})
+    assert ok.status_code == 201, ok.text
+    wait_for(lambda: c.get(f"/runs/{ok.json()['id']}").json()["state"] == "finished")
+
+
+def test_a_run_whose_summary_cannot_be_written_is_never_registered(tmp_path):
+    """Item 1, at the manager: whatever fails while creating a run (here: the summary cannot be
+    encoded) leaves no run, no slot, no files and no unstarted worker behind."""
+    import dataclasses
+
+    import pytest
+
+    from cfdash.core import registry
+    from cfdash.core.records import RunSpec
+    from server.manager import RunManager
+
+    sc = dataclasses.replace(registry.get_scenario("nominal"), name="\ud800")
+    m = RunManager(str(tmp_path), max_runs=1)
+    try:
+        with pytest.raises(ValueError):
+            m.create(RunSpec(sc, "nominal", "linear", seed=0, steps=20, rate_hz=None))
+        assert m.list() == [] and m.workers_alive() == 0 and list(tmp_path.iterdir()) == []
+        rid = m.create({"scenario": "nominal", "controller": "nominal", "steps": 20})[0]   # the slot is free
+        wait_for(lambda: m.get(rid)["state"] == "finished")
+    finally:
+        m.shutdown()
