@@ -1,0 +1,130 @@
+"""The structural bank on synthetic output-space data with a known answer, and its decision rule
+(margin over the current winner, separation from the rivals) on scores set by hand."""
+
+import numpy as np
+import pytest
+
+from cfdash.core.bank import HypothesisBank, HypothesisConfig
+from cfdash.core.models.linear import LinearModel
+from cfdash.core.scenario import A1, A2, B0, DC_OBS
+
+A0 = np.array(A1)
+B = np.array(B0)
+C0 = np.array([[1.1, 0.2], [-0.1, 0.9]])
+
+
+def _model():
+    return LinearModel(A0, B, C0, 1e-4 * np.eye(2), 1e-4 * np.eye(2))
+
+
+def _data(F, G, n, seed, sigma=0.01):
+    """y[t+1] = F y[t] + G u[t] + noise, with a rich multi-level input."""
+    rng = np.random.default_rng(seed)
+    u = np.repeat(rng.uniform(-1.5, 1.5, n // 4 + 1), 4)[:n]
+    y = np.zeros((n + 1, 2))
+    y[0] = [0.3, -0.2]
+    for t in range(n):
+        y[t + 1] = F @ y[t] + G * u[t] + sigma * rng.standard_normal(2)
+    return y, u
+
+
+def _run(F, G, seed, n=150):
+    bank = HypothesisBank(HypothesisConfig())
+    y, u = _data(F, G, n, seed)
+    bank.start(_model(), y[0], 0)
+    posts = []
+    for t in range(1, n + 1):
+        bank.observe(y[t], u[t - 1], t, 0)
+        post = bank.posterior()
+        assert sum(post.values()) == pytest.approx(1.0, abs=1e-12)
+        assert all(0.0 <= p <= 1.0 for p in post.values())
+        posts.append(post)
+    return bank, posts
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_no_change_keeps_none(seed):
+    F0 = C0 @ A0 @ np.linalg.inv(C0)
+    bank, _ = _run(F0, C0 @ B[:, 0], seed)
+    assert bank.winner == "none"
+    assert bank.active() == ()
+    assert max(bank.scores(), key=bank.scores().get) == "none"   # BIC prefers no extra parameters
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_dynamics_change_is_explained_by_A(seed):
+    bank, posts = _run(C0 @ np.array(A2) @ np.linalg.inv(C0), C0 @ B[:, 0], seed)
+    assert bank.winner == "A"
+    assert bank.active() == ("A",)
+    assert posts[-1]["A"] > 0.99
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_sensor_change_is_explained_by_C(seed):
+    C1 = C0 + np.array(DC_OBS)          # a non-uniform change of the sensor
+    bank, posts = _run(C1 @ A0 @ np.linalg.inv(C1), C1 @ B[:, 0], seed)
+    assert bank.winner == "C"
+    assert bank.active() == ("C",)
+    assert posts[-1]["C"] > 0.99
+    np.testing.assert_allclose(bank._c_est, C1, atol=0.05)   # and the fit finds the new sensor
+
+
+def _scripted(script, min_steps=30):
+    """Feed a bank whose fit returns scores set by hand; script: [(n_samples, scores)]."""
+    cfg = HypothesisConfig(min_steps=min_steps)
+    bank = HypothesisBank(cfg)
+    bank.start(_model(), np.zeros(2), 0)
+    scores = {}
+    bank._fit = lambda: dict(scores)
+    t = 0
+    out = []
+    for n, sc in script:
+        scores.clear()
+        scores.update(sc)
+        while len(bank._buf) < n or bank._k % cfg.every:
+            t += 1
+            bank.observe(np.zeros(2), 0.0, t, 0)
+        out.append(bank.winner)
+    return bank, out
+
+
+def test_margin_over_the_current_winner():
+    m = HypothesisConfig().margin
+    _, w = _scripted([(40, {"none": 0.0, "A": m - 0.1, "C": -50.0})])
+    assert w == ["none"]                         # better, but by less than the margin
+    _, w = _scripted([(40, {"none": 0.0, "A": m + 0.1, "C": -50.0})])
+    assert w == ["A"]
+    # back to "none" needs the margin too
+    _, w = _scripted([(40, {"none": 0.0, "A": m + 0.1, "C": -50.0}),
+                      (45, {"none": m - 0.1, "A": 0.0, "C": -50.0}),
+                      (50, {"none": m + 0.1, "A": 0.0, "C": -50.0})])
+    assert w == ["A", "A", "none"]
+
+
+def test_early_decisions_need_four_margins():
+    m = HypothesisConfig().margin
+    _, w = _scripted([(15, {"none": 0.0, "A": 4 * m - 0.1, "C": -50.0})])
+    assert w == ["none"]
+    _, w = _scripted([(15, {"none": 0.0, "A": 4 * m + 0.1, "C": -50.0})])
+    assert w == ["A"]
+
+
+def test_separation_from_rivals():
+    s = HypothesisConfig().separation
+    _, w = _scripted([(40, {"none": 0.0, "A": 10.0, "C": 10.0 - s + 0.1})])
+    assert w == ["none"]                         # ambiguous between A and C: keep the winner
+    _, w = _scripted([(40, {"none": 0.0, "A": 10.0, "C": 10.0 - s - 0.1})])
+    assert w == ["A"]
+
+
+def test_posterior_is_the_normalised_bic_weight_and_the_bank_closes():
+    bank, _ = _scripted([(40, {"none": 0.0, "A": 1.0, "C": -1.0})])
+    post = bank.posterior()
+    w = np.exp([0.0, 1.0, -1.0])
+    np.testing.assert_allclose([post["none"], post["A"], post["C"]], w / w.sum(), rtol=1e-12)
+    assert bank.target() is not None            # open: the inactive blocks return to the anchor
+    t_end = bank.cfg.window + 1
+    bank.observe(np.zeros(2), 0.0, t_end, 0)
+    assert not bank.open
+    assert bank.posterior() == {bank.winner: 1.0}
+    assert bank.target() is None
