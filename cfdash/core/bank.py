@@ -1,4 +1,37 @@
-"""The structural bank: which block of the model should reorganise after a surprise, decided by data."""
+"""The structural bank: which blocks of the model should reorganise after a surprise, decided by data.
+
+What data can tell apart lives in output space. With (A0, B0, C0) the model as it stands when the bank
+opens (a later shift is diagnosed against the model already adapted to an earlier one), the samples
+(y[t], u[t], y[t+1]) that follow are explained by y[t+1] ~= F y[t] + G u[t], and the model at the event
+predicts F0 = C0 A0 C0^-1, G0 = C0 B0. The hypotheses and their output-space families:
+
+    name   blocks   family                                       k (free numbers)
+    none   -        F = F0,            G = G0                     0
+    B      B        F = F0,            G free                     2   (actuator gain or routing)
+    A      A        F free,            G = G0                     4   (dynamics)
+    C      C        F = C A0 C^-1,     G = C B0,  C free          4   (sensor)
+    A+B    A, B     F free,            G free                     6   (dynamics and actuator)
+
+Equivalences (exact for a linear model, whatever the data): a sensor change commuting with A0
+(C = a I + b A0, e.g. a uniform gain C = k I) leaves F = F0 and moves G anywhere in R^2, so B is nested
+in C; "B+C" spans the same family as C (F on the similarity orbit of F0, any G) and "A+C" the same as
+A+B (any F and G). So B+C and A+C are not scored separately: they are reported as C and A+B. Where
+nested families fit equally well, the smaller one wins by its smaller penalty (parsimony): an actuator
+gain change and a uniform sensor gain change are told apart by nothing in y and u; the bank calls both
+"B", which keeps the state estimate x = C0^-1 y.
+
+Scores: each hypothesis is fitted by least squares (C by Gauss-Newton) and scored by its Gaussian
+log-likelihood with the fitted residual covariance minus k/2 log n (BIC: the Laplace approximation of
+the log marginal likelihood), plus a log prior. `posterior()` normalises exp(score): the number that
+goes into every step record. The prior is where the cost of a wrong choice enters: a wrong "C"
+rescales the state estimate (the loop then tracks a scaled state, up to several times the nominal's
+error), a wrong "B" or "A" where the sensor changed behaves like the nominal model; so C starts
+`c_prior` nats behind (a decision-theoretic threshold: choose C only when its posterior odds exceed
+the loss ratio). The winner changes to a hypothesis that beats it by `margin` nats and every rival by
+`separation` (x4 before `min_steps` samples); the bank closes `window` steps after the last surprise
+event. The fits only choose which blocks adapt; the adaptation is the rate-limited gradient step of
+`adaptation.adapt_step`.
+"""
 
 from __future__ import annotations
 
@@ -8,47 +41,55 @@ import numpy as np
 
 from .models.base import LOG2PI, LatentModel
 
+#: hypothesis -> the model blocks it adapts
+HYPOTHESIS_BLOCKS: dict[str, tuple[str, ...]] = {
+    "none": (), "B": ("B",), "A": ("A",), "C": ("C",), "A+B": ("A", "B"),
+}
+#: free numbers of each output-space family (the BIC penalty is k/2 log n)
+HYPOTHESIS_DOF: dict[str, int] = {"none": 0, "B": 2, "A": 4, "C": 4, "A+B": 6}
+
 
 @dataclass(frozen=True)
 class HypothesisConfig:
-    """Competing structural explanations of a surprise, compared by windowed likelihood (BIC)."""
+    """Competing structural explanations of a surprise, compared by windowed BIC."""
 
-    hypotheses: tuple[tuple[str, tuple[str, ...]], ...] = (("A", ("A",)), ("C", ("C",)))
+    hypotheses: tuple[str, ...] = ("none", "B", "A", "C")
+    c_prior: float = 0.0          # nats the sensor hypothesis starts behind (module doc)
     margin: float = 2.0           # nats a hypothesis must gain over the current winner (Bayes factor e^2) ...
     separation: float = 2.0       # ... and over every rival hypothesis (else: ambiguous, keep the winner)
     window: int = 200             # the bank stays open this many steps after the last surprise event
-    min_steps: int = 30           # samples before the first decision ...
-    early_steps: int = 10         # ... unless the evidence is overwhelming (4 x margin) after this many
+    min_steps: int = 30           # samples before a decision at the plain margin ...
+    early_steps: int = 10         # ... before that, from this many on, at 4 x the margin
     restart_surprise: float = 25.0  # a normalised surprise this large restarts an open bank
     max_samples: int = 300        # the fit uses at most the latest this many samples
     every: int = 5                # refit every this many steps
     gn_iters: int = 3             # Gauss-Newton iterations per refit of the sensor hypothesis
 
+    def __post_init__(self) -> None:
+        unknown = [h for h in self.hypotheses if h not in HYPOTHESIS_BLOCKS]
+        if unknown or "none" not in self.hypotheses:
+            raise ValueError(f"hypotheses must include 'none' and come from {list(HYPOTHESIS_BLOCKS)}, "
+                             f"got {list(self.hypotheses)}")
+        if self.margin < 0 or self.separation < 0 or self.c_prior < 0:
+            raise ValueError(f"margin, separation and c_prior must be >= 0, got {self.margin}, "
+                             f"{self.separation}, {self.c_prior}")
+        if not 1 <= self.early_steps <= self.min_steps <= self.max_samples:
+            raise ValueError(f"need 1 <= early_steps <= min_steps <= max_samples, got {self.early_steps}, "
+                             f"{self.min_steps}, {self.max_samples}")
+
+
+def gaussian_loglik(res: np.ndarray) -> float:
+    """Max log-likelihood of residuals (n, p) under N(0, S) with S their ML covariance."""
+    n, p = res.shape
+    S = res.T @ res / n + 1e-12 * np.eye(p)
+    return -0.5 * n * (float(np.linalg.slogdet(S)[1]) + p * (1.0 + LOG2PI))
+
 
 class HypothesisBank:
-    """Which part of the model should reorganise? Decided by data, in output coordinates.
-
-    At a surprise event the bank opens and keeps the samples (y[t], u[t], y[t+1]) that follow. With
-    (A0, B0, C0) the model at the event, each hypothesis is fitted to them by least squares in output
-    space, where the prediction is y[t+1] ~= F y[t] + G u[t]:
-
-        none   F = C0 A0 C0^-1,  G = C0 B0                 (0 parameters)
-        "A"    F free,           G = C0 B0                 (dynamics changed: 4 parameters)
-        "C"    F = C A0 C^-1,    G = C B0,  C free         (sensor changed: 4 parameters)
-
-    and scored by its Gaussian log-likelihood with the fitted residual covariance, minus the BIC
-    penalty k/2 log n. A dynamics shift moves the eigenvalues of F, which no sensor change (a
-    similarity transform) can reproduce; a sensor change moves the input gain G = C B0, which A alone
-    cannot: so the fits separate the two where the one-step gradient cannot. The winner changes to
-    a hypothesis that beats it by `margin` nats and every rival by `separation`; the bank closes
-    `window` steps after the last event, so a quiet regime costs nothing and noise never
-    restructures the model. The fits only choose which blocks adapt; the adaptation itself is the
-    rate-limited gradient step of `Adapter`.
-    """
+    """Which part of the model should reorganise? Decided by data, in output coordinates (module doc)."""
 
     def __init__(self, cfg: HypothesisConfig):
         self.cfg = cfg
-        self.blocks = dict(cfg.hypotheses)
         self.winner = "none"
         self.open = False
         self.opened_at: list[int] = []
@@ -58,9 +99,11 @@ class HypothesisBank:
         self._last_y: np.ndarray | None = None
         self._c_est: np.ndarray | None = None
         self._k = 0
+        self._A0 = self._C0 = np.eye(2)
+        self._B0 = np.zeros(2)
 
     def active(self) -> tuple[str, ...]:
-        return self.blocks.get(self.winner, ())
+        return HYPOTHESIS_BLOCKS[self.winner]
 
     def target(self) -> np.ndarray | None:
         """Where the blocks outside the winner go: back to the model at the event while the bank is
@@ -68,6 +111,7 @@ class HypothesisBank:
         return self.anchor if self.open else None
 
     def start(self, model: LatentModel, y_prev: np.ndarray | None, t: int) -> None:
+        """Open (or restart) on a surprise event, against the model as it stands now."""
         A, B, C = model.structural_matrices()
         self._A0, self._B0, self._C0 = A.copy(), B[:, 0].copy(), C.copy()
         self.anchor = model.get_params().copy()
@@ -76,6 +120,7 @@ class HypothesisBank:
         self._c_est = self._C0.copy()
         self._scores = {}
         self._k = 0
+        self.winner = "none"     # the winner is relative to the model at the event
         self.open = True
         self.opened_at.append(t)
 
@@ -94,40 +139,54 @@ class HypothesisBank:
         self._k += 1
         n = len(self._buf)
         if n >= self.cfg.early_steps and self._k % self.cfg.every == 0:
-            self._scores = self._fit()
-            sc = self._scores
-            best = max(sc, key=lambda k: sc[k])
-            cur = self.winner if self.winner in sc else "none"
-            need = 1.0 if n >= self.cfg.min_steps else 4.0
-            if best != cur and sc[best] > sc[cur] + need * self.cfg.margin:
-                rivals = [v for k, v in sc.items() if k not in (best, "none")]
-                if best == "none" or not rivals or sc[best] > max(rivals) + need * self.cfg.separation:
-                    self.winner = best
+            self._scores = self.fit(*self._arrays())
+            self.winner = self.decide(self._scores, self.winner, n)
         return self.winner
 
-    @staticmethod
-    def _loglik(res: np.ndarray) -> float:
-        n = len(res)
-        S = res.T @ res / n + 1e-12 * np.eye(res.shape[1])
-        return -0.5 * n * (float(np.log(np.linalg.det(S))) + res.shape[1] * (1.0 + LOG2PI))
+    def decide(self, sc: dict[str, float], current: str, n: int) -> str:
+        """Switch to the best-scoring hypothesis when it beats the current winner by `margin` and every
+        other rival by `separation` (x4 before `min_steps` samples); else keep the current one."""
+        best = max(sc, key=lambda k: sc[k])
+        cur = current if current in sc else "none"
+        need = 1.0 if n >= self.cfg.min_steps else 4.0
+        if best == cur or sc[best] <= sc[cur] + need * self.cfg.margin:
+            return current
+        rivals = [v for k, v in sc.items() if k not in (best, cur, "none")]
+        if rivals and sc[best] <= max(rivals) + need * self.cfg.separation:
+            return current
+        return best
 
-    def _fit(self) -> dict[str, float]:
+    def _arrays(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         y0 = np.array([b[0] for b in self._buf])
         u = np.array([b[1] for b in self._buf])
         y1 = np.array([b[2] for b in self._buf])
+        return y0, u, y1
+
+    def fit(self, y0: np.ndarray, u: np.ndarray, y1: np.ndarray) -> dict[str, float]:
+        """Score (nats: log-likelihood - BIC penalty + log prior) of each hypothesis on y1 ~ F y0 + G u."""
         n = len(u)
         A0, B0, C0 = self._A0, self._B0, self._C0
-        pen = 0.5 * 4 * np.log(n)
-        out: dict[str, float] = {}
         F0 = C0 @ A0 @ np.linalg.inv(C0)
-        out["none"] = self._loglik(y1 - y0 @ F0.T - np.outer(u, C0 @ B0))
-        if "A" in self.blocks:
-            Z = y1 - np.outer(u, C0 @ B0)
+        G0 = C0 @ B0
+        pen = 0.5 * np.log(n)
+        hyps = self.cfg.hypotheses
+        out: dict[str, float] = {"none": gaussian_loglik(y1 - y0 @ F0.T - np.outer(u, G0))}
+        if "B" in hyps:
+            Z = y1 - y0 @ F0.T
+            G = (u @ Z) / max(float(u @ u), 1e-12)
+            out["B"] = gaussian_loglik(Z - np.outer(u, G)) - HYPOTHESIS_DOF["B"] * pen
+        if "A" in hyps:
+            Z = y1 - np.outer(u, G0)
             F, *_ = np.linalg.lstsq(y0, Z, rcond=None)
-            out["A"] = self._loglik(Z - y0 @ F) - pen
-        if "C" in self.blocks:
+            out["A"] = gaussian_loglik(Z - y0 @ F) - HYPOTHESIS_DOF["A"] * pen
+        if "A+B" in hyps:
+            X = np.hstack([y0, u[:, None]])
+            W, *_ = np.linalg.lstsq(X, y1, rcond=None)
+            out["A+B"] = gaussian_loglik(y1 - X @ W) - HYPOTHESIS_DOF["A+B"] * pen
+        if "C" in hyps:
             c = self._gauss_newton(y0, u, y1)
-            out["C"] = self._loglik(self._res_c(c, y0, u, y1).reshape(n, 2)) - pen
+            out["C"] = (gaussian_loglik(self._res_c(c, y0, u, y1).reshape(n, 2)) - HYPOTHESIS_DOF["C"] * pen
+                        - self.cfg.c_prior)
         return out
 
     def _res_c(self, c: np.ndarray, y0: np.ndarray, u: np.ndarray, y1: np.ndarray) -> np.ndarray:
@@ -154,12 +213,12 @@ class HypothesisBank:
         return c
 
     def scores(self) -> dict[str, float]:
-        """The latest penalised log-likelihoods (nats) of the hypotheses, {} before the first fit."""
+        """The latest scores (nats) of the hypotheses, {} before the first fit."""
         return dict(self._scores)
 
     def posterior(self) -> dict[str, float]:
-        """P(hypothesis | window) from the penalised log-likelihoods (BIC weights, flat prior): sums
-        to 1. Before a fit or while closed: all mass on the current winner."""
+        """P(hypothesis | window) from the scores (the BIC approximation of the evidence times the
+        prior): sums to 1. Before a fit or while closed: all mass on the current winner."""
         sc = self._scores
         if not self.open or not sc:
             return {self.winner: 1.0}
