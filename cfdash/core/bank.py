@@ -102,6 +102,13 @@ class HypothesisBank:
         self._A0 = self._C0 = np.eye(2)
         self._B0 = np.zeros(2)
 
+    def reset(self) -> None:
+        """Close and forget: the controller returned to its starting model."""
+        self.open = False
+        self.winner = "none"
+        self._buf = []
+        self._scores = {}
+
     def active(self) -> tuple[str, ...]:
         return HYPOTHESIS_BLOCKS[self.winner]
 
@@ -120,7 +127,8 @@ class HypothesisBank:
         self._c_est = self._C0.copy()
         self._scores = {}
         self._k = 0
-        self.winner = "none"     # the winner is relative to the model at the event
+        if not self.open:
+            self.winner = "none"     # a new event: the winner is relative to the model as it stands
         self.open = True
         self.opened_at.append(t)
 

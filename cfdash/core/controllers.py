@@ -26,12 +26,29 @@ import numpy as np
 
 from .adaptation import AdaptConfig, AdaptPrior, AdaptState, adapt_step, carry_sensitivity
 from .bank import HypothesisBank, HypothesisConfig
-from .bmpc import BMPC, MPCConfig
-from .models.base import Belief, LatentModel, Predictive, predict, update
+from .bmpc import BMPC, MPCConfig, QPResult
+from .models.base import Belief, LatentModel, Predictive, gauss_logpdf, predict, update
 from .records import Timing
 from .scenario import Scenario
 from .surprise import SurpriseMonitor, SurpriseStats
 from .tightening import TighteningConfig, plan_variances, tightening
+
+
+@dataclass(frozen=True)
+class SafetyConfig:
+    """What protects the loop while the model may be wrong (see `Controller`)."""
+
+    harm_rate: float = 0.02       # EWMA rate of the log-likelihood ratio against the starting model (50 steps)
+    harm_llr: float = 0.5         # nats per step below which the controller returns to the starting model
+    lockup_steps: int = 5         # steps outside the box with |u| at its bound before the recovery plan
+    recovery_horizon: int = 40    # horizon of the recovery plan
+
+    def __post_init__(self) -> None:
+        if not 0.0 < self.harm_rate <= 1.0:
+            raise ValueError(f"harm_rate must be in (0, 1], got {self.harm_rate}")
+        if self.harm_llr <= 0 or self.lockup_steps < 1 or self.recovery_horizon < 2:
+            raise ValueError(f"need harm_llr > 0, lockup_steps >= 1, recovery_horizon >= 2, got {self.harm_llr}, "
+                             f"{self.lockup_steps}, {self.recovery_horizon}")
 
 
 @dataclass(frozen=True)
@@ -44,11 +61,13 @@ class ControllerSpec:
     adapt: AdaptConfig | None = None
     tighten: TighteningConfig | None = None
     hypotheses: HypothesisConfig | None = None
+    safety: SafetyConfig | None = None   # do-no-harm check and lock-up recovery (adaptive controllers)
     mpc: MPCConfig = MPCConfig()
 
 
 CF_ADAPT = AdaptConfig()
-CF_TIGHT = TighteningConfig()
+CF_TIGHT = TighteningConfig(inflate=True)
+CF_SAFETY = SafetyConfig()
 CF_HYP = HypothesisConfig()
 
 BUILTIN_CONTROLLERS: tuple[ControllerSpec, ...] = (
@@ -60,13 +79,15 @@ BUILTIN_CONTROLLERS: tuple[ControllerSpec, ...] = (
     ControllerSpec("fixed", "Fixed pre-trained model with uncertainty- and surprise-aware tightening.",
                    tighten=CF_TIGHT),
     ControllerSpec("cf", "CF: surprise-driven rate-limited adaptation + uncertainty/surprise tightening.",
-                   adapt=CF_ADAPT, tighten=CF_TIGHT, hypotheses=CF_HYP),
+                   adapt=CF_ADAPT, tighten=CF_TIGHT, hypotheses=CF_HYP, safety=CF_SAFETY),
     ControllerSpec("cf-no-ratelimit", "Ablation: cf without the CFI rate limit.",
-                   adapt=replace(CF_ADAPT, rate_limit=False), tighten=CF_TIGHT, hypotheses=CF_HYP),
+                   adapt=replace(CF_ADAPT, rate_limit=False), tighten=CF_TIGHT, hypotheses=CF_HYP,
+                   safety=CF_SAFETY),
     ControllerSpec("cf-theorem1", "cf with the paper's Theorem-1 step alpha_t = eta_t / (1 + S_t).",
-                   adapt=replace(CF_ADAPT, policy="theorem1"), tighten=CF_TIGHT, hypotheses=CF_HYP),
+                   adapt=replace(CF_ADAPT, policy="theorem1"), tighten=CF_TIGHT, hypotheses=CF_HYP,
+                   safety=CF_SAFETY),
     ControllerSpec("cf-no-tightening", "Ablation: cf without any constraint tightening.",
-                   adapt=CF_ADAPT, hypotheses=CF_HYP),
+                   adapt=CF_ADAPT, hypotheses=CF_HYP, safety=CF_SAFETY),
 )
 
 
@@ -95,6 +116,28 @@ class ControlOutput:
     timing: Timing
 
 
+class _Shadow:
+    """A fixed copy of a model with its own filter: the reference the adapted model must beat."""
+
+    def __init__(self, model: LatentModel):
+        self.model = model.clone()
+        self.belief: Belief | None = None
+
+    def step(self, y: np.ndarray, u_prev: float, t: int) -> float:
+        """log p(y[t] | y[..t-1]) under the reference, then its filter update."""
+        m = self.model
+        if self.belief is None:
+            b0 = m.initial_belief()
+            C, d = m.observation(b0.mean, t)
+            S = C @ b0.cov @ C.T + m.obs_cov()
+            pred = Predictive(b0.mean, b0.cov, C @ b0.mean + d, 0.5 * (S + S.T), C)
+        else:
+            pred = predict(m, self.belief, u_prev, t - 1)
+        logp = gauss_logpdf(y - pred.o_mean, pred.o_cov)[0]
+        self.belief = update(m, pred, y)
+        return logp
+
+
 class Controller:
     """Filter -> surprise -> adaptation -> tightening -> BMPC, one `step` per sample."""
 
@@ -111,6 +154,15 @@ class Controller:
         self.prior = AdaptPrior.from_model(model, acfg) if acfg is not None else None
         self.adapt_state = AdaptState()
         self.t_event = -10**9      # the last surprise event or structural decision (one owner: here)
+        self.s_bar_prev = 0.0
+        self.nis = 1.0
+        # do no harm: the model the controller started from, filtered alongside (fixed), and the
+        # smoothed log-likelihood ratio of the current model against it
+        self.ref = _Shadow(model) if (acfg is not None and spec.safety is not None) else None
+        self.llr = 0.0
+        self.reverting = False
+        self._locked = 0           # consecutive steps outside the box with |u| at its bound
+        self.backup: BMPC | None = None   # the long-horizon recovery plan, built on the first lock-up      # the smoothed surprise before this step (an abrupt spike restarts the bank)
         # the structural bank needs (A, B, C) in output space
         self.bank = HypothesisBank(spec.hypotheses) if (acfg is not None and spec.hypotheses is not None
                                                         and model.has_structure) else None
@@ -133,19 +185,40 @@ class Controller:
             return Predictive(b0.mean, b0.cov, C @ b0.mean + d, 0.5 * (S + S.T), C)
         return predict(m, self.belief, self.u_prev, t - 1)
 
+    def _harm_check(self, t: int, y: np.ndarray, logp: float) -> None:
+        """Keep an adapted model only while it predicts better than the model it started from:
+        llr = EWMA_harm_rate(log p_current(y) - log p_start(y)); below -harm_llr nats per step the
+        controller returns to the starting model (rate-limited) and its hypothesis to "none"."""
+        sc = self.spec.safety
+        assert self.ref is not None and sc is not None
+        lr = logp - self.ref.step(y, self.u_prev, t)
+        self.llr += sc.harm_rate * (lr - self.llr)
+        if self.hypothesis not in (None, "none") and self.llr < -sc.harm_llr and not self.reverting:
+            self.reverting = True
+            if self.bank is not None:
+                self.bank.reset()
+            self.hypothesis = "none"
+
     def _structure(self, t: int, y: np.ndarray, s: SurpriseStats) -> tuple[tuple[str, ...] | None,
                                                                             np.ndarray | None]:
         """Events and the structural bank: which blocks adapt now, and where the others go."""
         assert self.adapt_cfg is not None
+        s_prev = max(self.s_bar_prev, 1.0)
+        self.s_bar_prev = s.smoothed
         if s.smoothed > self.adapt_cfg.event_threshold:
             self.t_event = t - 1
         bank = self.bank
+        if self.reverting and self.prior is not None:
+            if np.linalg.norm(self.model.get_params() - self.prior.theta0) < 1e-9:
+                self.reverting = False
+            else:
+                return (), self.prior.theta0
         if bank is None:
             return None, None
         if s.smoothed > self.adapt_cfg.event_threshold:
             # open on an event; start afresh on an abrupt one (a spike far above the level that
             # opened the bank), so samples from before it do not mix into the fits
-            if not bank.open or (s.centred > bank.cfg.restart_surprise
+            if not bank.open or (s.centred > bank.cfg.restart_surprise and s.centred > 5.0 * s_prev
                                  and t - bank.opened_at[-1] > bank.cfg.early_steps):
                 bank.start(self.model, self.y_prev, t)
         before = self.hypothesis
@@ -154,12 +227,41 @@ class Controller:
             self.t_event = t - 1   # a structural decision restarts the step schedule
         return bank.active(), bank.target()
 
+    def _recover(self, b: Belief, ref: np.ndarray) -> tuple[QPResult, np.ndarray]:
+        """The way out of an input lock-up (state outside the box, |u| at its bound for `lockup_steps`
+        steps): the short horizon sees only that pushing harder shrinks the violation now; a plan over
+        `recovery_horizon` steps, with the reference beyond the horizon taken as the box's centre, sees
+        the detour back into the box. Its first N steps stand for the plan in the record."""
+        assert self.spec.safety is not None
+        m, NB = self.model, self.spec.safety.recovery_horizon
+        if self.backup is None:
+            self.backup = BMPC(replace(self.mpc_cfg, horizon=NB), m.nz, m.nx, self.x_max, self.u_max)
+        bk = self.backup
+        zs, us = bk.linearisation_points(b.mean)
+        trans = m.transitions_along(zs, us, 0)
+        decs = [m.decoder(b.mean)] * NB if m.constant_decoder else m.decoders_along(zs)
+        beta = np.zeros((NB, m.nx))
+        if self.spec.tighten is not None:
+            beta = tightening(self.spec.tighten, self.x_max, plan_variances(m, b.cov, trans, decs, zs, us),
+                              self.monitor.s_bar)
+        refl = np.zeros((NB, m.nx))
+        refl[:len(ref)] = ref
+        res = bk.solve(b.mean, trans, decs, refl, beta, time_invariant=m.time_invariant,
+                       constant_decoder=m.constant_decoder)
+        N = self.N
+        return QPResult(u=res.u, z_plan=res.z_plan[:N], u_plan=res.u_plan[:N], status=res.status, ok=res.ok,
+                        iters=res.iters, solve_us=res.solve_us, fallback=res.fallback), beta[:N]
+
     def step(self, t: int, y: np.ndarray, ref: np.ndarray) -> ControlOutput:
         """y: observation y[t]; ref: (N, nx) physical references for x[t+1..t+N]."""
         t0 = time.perf_counter()
         m = self.model
         pred = self._prior(t)
         s = self.monitor.observe(y - pred.o_mean, pred.o_cov)
+        # normalised innovation squared e^T S^-1 e / p, smoothed: 1 when the model's predictive is right
+        self.nis += self.monitor.smoothing * (1.0 + 2.0 * s.centred / len(y) - self.nis)
+        if self.ref is not None:
+            self._harm_check(t, y, -s.raw)
         t1 = time.perf_counter()
         alpha = eta = cfi = drift = dnorm = 0.0
         if self.adapt_cfg is not None and self.prior is not None and self.belief is not None:
@@ -193,11 +295,19 @@ class Controller:
             decs = m.decoders_along(z_nom)
         if self.spec.tighten is not None:
             pv = plan_variances(m, b.cov, trans, decs, zs, us)
+            if self.spec.tighten.inflate:
+                pv = pv * max(self.nis, 1.0)
             beta = tightening(self.spec.tighten, self.x_max, pv, self.monitor.s_bar)
         else:
             beta = np.zeros((self.N, m.nx))
-        res_qp = self.mpc.solve(b.mean, trans, decs, ref, beta, time_invariant=m.time_invariant,
-                                constant_decoder=m.constant_decoder)
+        outside = bool(np.any(np.abs(x_hat) > self.x_max))
+        saturated = abs(self.u_prev) >= self.u_max * (1.0 - 1e-2)
+        self._locked = self._locked + 1 if (outside and saturated) else 0
+        if self.spec.safety is not None and self._locked >= self.spec.safety.lockup_steps:
+            res_qp, beta = self._recover(b, ref)
+        else:
+            res_qp = self.mpc.solve(b.mean, trans, decs, ref, beta, time_invariant=m.time_invariant,
+                                    constant_decoder=m.constant_decoder)
         if m.constant_decoder:
             D, e, _ = decs[0]
             x_plan = res_qp.z_plan @ D.T + e

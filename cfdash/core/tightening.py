@@ -36,6 +36,7 @@ class TighteningConfig:
     cap: float = 0.9
 
     joint: bool = True              # split delta over the 2 nx N half-spaces of the plan (Boole)
+    inflate: bool = False           # scale the variances by the innovations' evidence of model error
 
     def __post_init__(self) -> None:
         if not 0.0 < self.delta < 0.5:
