@@ -25,7 +25,7 @@ from dataclasses import dataclass, replace
 import numpy as np
 
 from .adaptation import AdaptConfig, AdaptPrior, AdaptState, adapt_step, carry_sensitivity
-from .bank import HypothesisBank, HypothesisConfig
+from .bank import HYPOTHESIS_BLOCKS, HypothesisBank, HypothesisConfig
 from .bmpc import BMPC, MPCConfig, QPResult
 from .models.base import Belief, LatentModel, Predictive, gauss_logpdf, predict, update
 from .records import Timing
@@ -164,8 +164,12 @@ class Controller:
         self._locked = 0           # consecutive steps outside the box with |u| at its bound
         self.backup: BMPC | None = None   # the long-horizon recovery plan, built on the first lock-up      # the smoothed surprise before this step (an abrupt spike restarts the bank)
         # the structural bank needs (A, B, C) in output space
-        self.bank = HypothesisBank(spec.hypotheses) if (acfg is not None and spec.hypotheses is not None
-                                                        and model.has_structure) else None
+        self.bank = None
+        if acfg is not None and spec.hypotheses is not None and model.has_structure:
+            # only the hypotheses whose blocks this model has (a family may adapt a subset)
+            have = model.param_blocks()
+            hyps = tuple(h for h in spec.hypotheses.hypotheses if all(b in have for b in HYPOTHESIS_BLOCKS[h]))
+            self.bank = HypothesisBank(replace(spec.hypotheses, hypotheses=hyps))
         self.y_prev: np.ndarray | None = None
         self.hypothesis = "none" if self.bank else None
         self.belief: Belief | None = None
