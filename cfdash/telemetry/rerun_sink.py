@@ -39,7 +39,10 @@ idempotent, so the run manager may call it at the end of a run and again at serv
 from __future__ import annotations
 
 import json
+import logging
 import math
+import os
+import re
 import threading
 import time
 from typing import Any
@@ -52,6 +55,8 @@ import rerun.blueprint as rrb
 from cfdash.core.scenario import Scenario
 
 from ..core.records import TIMING_FIELDS, StepRecord, encode_record
+
+log = logging.getLogger("cfdash.telemetry")
 
 APP_ID = "cfdash"
 TIMELINE = "step"
@@ -188,7 +193,10 @@ class RerunSink:
                                            server_memory_limit="64MiB"))
             self.live_url = f"rerun+http://127.0.0.1:{int(live_grpc_port)}/proxy"
             self.flush_sec = self.live_flush_sec
-        rec.set_sinks(*sinks, default_blueprint=default_blueprint())
+        try:
+            set_sinks(rec, sinks, default_blueprint())
+        except RuntimeError as e:   # e.g. a full disk: the errno back
+            raise _os_error(e) from e
         self._rec = rec
         self._log_static(scenario, controller)
 
@@ -326,14 +334,121 @@ class RerunSink:
     def steps_logged(self) -> int:
         return self._n_steps
 
-    def close(self) -> None:
-        """Send what is buffered, flush and disconnect (writes the footer). Idempotent."""
+    close_timeout_s = 10.0
+
+    def close(self, timeout: float | None = None) -> None:
+        """Send what is buffered, flush and disconnect (writes the footer), then release the stream so
+        that its threads end (`release_streams`). Idempotent.
+
+        Bounded: Rerun's disconnect can block on a stalled disk, so the closing runs on a helper
+        thread; if it has not returned within `timeout` (default `close_timeout_s`) the stream is
+        left to it and `TimeoutError` is raised. Rerun's own I/O errors come back as `OSError`."""
         with self._lock:
             if self._closed:
                 return
             self._closed = True
             try:
                 self._send_locked()
-                self._rec.flush(timeout_sec=10.0)
-            finally:
-                self._rec.disconnect()
+            except Exception as e:   # e.g. a full disk: still disconnect below
+                first: BaseException | None = _os_error(e)
+            else:
+                first = None
+            rec, self._rec = self._rec, None
+        errors: list[BaseException] = []
+        held = [rec]      # the helper takes the last reference: the stream is dropped when it is done
+        del rec
+
+        def finish() -> None:
+            stream = held.pop()
+            try:
+                stream.flush(timeout_sec=min(5.0, timeout or self.close_timeout_s))
+            except Exception as e:
+                errors.append(_os_error(e))
+            try:
+                stream.disconnect()
+            except Exception as e:
+                errors.append(_os_error(e))
+            del stream
+            release_streams()
+
+        helper = threading.Thread(target=finish, name=f"rerun-close-{self.run_id}", daemon=True)
+        helper.start()
+        helper.join(timeout if timeout is not None else self.close_timeout_s)
+        if helper.is_alive():
+            raise TimeoutError(f"recording: Rerun did not close {self.path} within "
+                               f"{timeout if timeout is not None else self.close_timeout_s:g} s")
+        if first is not None:
+            raise first
+        if errors:
+            raise errors[0]
+
+
+def set_sinks(rec: rr.RecordingStream, sinks: list[Any], blueprint: rrb.Blueprint) -> None:
+    """`rec.set_sinks(*sinks, default_blueprint=blueprint)`, without its leak.
+
+    rerun-sdk 0.41 builds the default blueprint on a stream of its own whose memory sink holds that
+    stream (a cycle): it is never dropped, and keeps two threads per recording for the life of the
+    process. Here the same steps are taken (`rerun.blueprint.api.create_in_memory_blueprint`), then
+    the blueprint stream is disconnected once the sinks have its data, which breaks the cycle."""
+    import rerun_bindings
+    from rerun.recording_stream import RecordingStream
+
+    app_id = rec.get_application_id() or APP_ID
+    bp_stream = RecordingStream._from_native(rerun_bindings.new_blueprint(
+        application_id=app_id, make_default=False, make_thread_default=False, default_enabled=True))
+    try:
+        bp_stream.set_time("blueprint", sequence=0)
+        blueprint.to_blueprint()._log_to_stream(bp_stream)
+        storage = bp_stream.memory_recording().storage
+        rerun_bindings.set_sinks(list(sinks), default_blueprint=storage, recording=rec.to_native())
+    finally:
+        bp_stream.disconnect()
+
+
+_OS_ERROR = re.compile(r"\(os error (\d+)\)")
+
+
+def _os_error(e: BaseException) -> BaseException:
+    """Rerun reports I/O failures as RuntimeError("... (os error 28)"): give them back their errno."""
+    if isinstance(e, RuntimeError):
+        m = _OS_ERROR.search(str(e))
+        if m:
+            err = OSError(int(m.group(1)), f"{os.strerror(int(m.group(1)))} (rerun: {e})")
+            err.__cause__ = e
+            return err
+    return e
+
+
+_reaper_lock = threading.Lock()
+_reaper_wake = threading.Event()
+_reaper: threading.Thread | None = None
+
+
+def release_streams() -> None:
+    """Let Rerun drop the streams nobody holds any more, so that their threads end.
+
+    rerun-sdk 0.41 keeps every stream in a registry of its own: a stream that was disconnected and
+    dropped on the Python side keeps its RecordingStream and ChunkBatcher threads (2 per stream,
+    data and blueprint) until `flush_and_cleanup_orphaned_recordings()` runs. That call also flushes
+    every live stream, blocking, and gives up at the first failed flush, so it runs here on one
+    background thread (never on a run's worker), and again a second later if it failed."""
+    global _reaper
+    with _reaper_lock:
+        if _reaper is None or not _reaper.is_alive():
+            _reaper = threading.Thread(target=_reap_forever, name="rerun-release", daemon=True)
+            _reaper.start()
+    _reaper_wake.set()
+
+
+def _reap_forever() -> None:
+    import rerun_bindings
+
+    while True:
+        _reaper_wake.wait()
+        _reaper_wake.clear()
+        try:
+            rerun_bindings.flush_and_cleanup_orphaned_recordings()
+        except Exception as e:   # another live stream could not flush (a full disk): try again later
+            log.debug("rerun: releasing closed streams failed (%s); retrying in 1 s", e)
+            time.sleep(1.0)
+            _reaper_wake.set()

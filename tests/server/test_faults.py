@@ -56,3 +56,34 @@ def test_a_run_whose_summary_cannot_be_written_is_never_registered(tmp_path):
         wait_for(lambda: m.get(rid)["state"] == "finished")
     finally:
         m.shutdown()
+
+
+def _threads() -> int:
+    import os
+
+    return len(os.listdir("/proc/self/task"))
+
+
+def test_recorded_runs_leave_no_threads_behind(tmp_path):
+    """Item 2: every run's Rerun stream is closed and released (its RecordingStream and ChunkBatcher
+    threads end), with a file sink and with a live gRPC server sink. Before: +2..4 threads per run."""
+    import pytest
+
+    from server.manager import RunManager
+    from srv_helpers import free_port
+
+    for grpc in (None, free_port()):
+        m = RunManager(str(tmp_path / f"d{grpc}"), max_runs=2, rerun_grpc_port=grpc)
+        try:
+            rid = m.create({"scenario": "nominal", "controller": "nominal", "steps": 5})[0]
+            wait_for(lambda: m.get(rid)["state"] == "finished")
+            base = _threads()
+            for _ in range(20):
+                rid = m.create({"scenario": "nominal", "controller": "nominal", "steps": 5})[0]
+                wait_for(lambda: m.get(rid)["state"] == "finished")
+            try:
+                wait_for(lambda: _threads() <= base + 3, timeout=10)
+            except AssertionError:
+                pytest.fail(f"grpc={grpc}: {_threads() - base} more threads after 20 runs")
+        finally:
+            m.shutdown()
