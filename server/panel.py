@@ -199,6 +199,7 @@ class Panel:
             self.h_resume = gui.add_button("Resume", icon=viser_icon("PLAYER_PLAY"))
             self.h_stop = gui.add_button("Stop", color="red", icon=viser_icon("PLAYER_STOP"))
             self.h_msg = gui.add_markdown("")
+        self._build_diagnosis()
         with gui.add_folder("Start a run", expand_by_default=False):
             self.h_scn = gui.add_dropdown("Scenario", options=tuple(registry.scenario_names()),
                                           initial_value="abrupt")
@@ -457,6 +458,7 @@ class Panel:
                     self.h_charts[key].data = d
                 self._draw_scene(recs, base_recs)
         self._draw_status(recs)
+        self._draw_diagnosis(recs)
         # Keep the panel under ~MAX_DUTY of one core so it never slows the runs down (see
         # benchmarks/panel_push.py for what a push costs per window size).
         cost = time.thread_time() - t0
@@ -499,6 +501,7 @@ class Panel:
         self._dirty = True
         if run_id is None:
             self.h_status.content = "No run selected."
+            self._draw_diagnosis([])
             self._show_compare(False)
             return
         try:
@@ -563,6 +566,25 @@ class Panel:
             if b.plan is not None and b.plan.x:
                 self.s_bplan.points = pv.polyline_segments([b.x_hat[:2]] + list(b.plan.x), 0.011)
             self.s_btight.points = pv.box_segments(b.bounds.x_tight, 0.011)
+
+    # ------------------------------------------------------------------ the diagnosis bar (issue 10 item 4)
+    def _build_diagnosis(self) -> None:
+        """A folder under "Run": one bar per structural hypothesis (posterior), the adapted one in blue."""
+        with self.server.gui.add_folder("Diagnosis: what changed?"):
+            self.h_diag = self.server.gui.add_html(pv.diagnosis_html(None, note="No run selected."))
+        self._diag_html = ""
+
+    def _draw_diagnosis(self, recs: list[StepRecord]) -> None:
+        """Updater thread: re-send the bar only when its HTML changed."""
+        if self.feed is None:
+            content = pv.diagnosis_html(None, note="No run selected.")
+        elif not recs:
+            content = pv.diagnosis_html(None, note="Waiting for steps…")
+        else:
+            content = pv.diagnosis_html(pv.diagnosis(recs), str(self._info.get("controller", "")))
+        if content != self._diag_html:
+            self._diag_html = content
+            self.h_diag.content = content
 
     def _draw_status(self, recs: list[StepRecord]) -> None:
         f = self.feed

@@ -260,3 +260,98 @@ def polyline_segments(xy: np.ndarray | list, z: float = 0.0) -> np.ndarray:
 
 
 CHI2_95_2D = 2.4477468306808166   # sqrt of the 95 % quantile of chi-square with 2 degrees of freedom
+
+
+# ----------------------------------------------------------------------------- diagnosis bar
+
+#: the order of the rows of the diagnosis bar (others, if a bank ever scores them, come after, by name)
+HYPOTHESIS_ORDER = ("none", "A", "B", "C", "A+B", "A+C", "B+C")
+
+
+def hypothesis_key(name: str) -> tuple[int, str]:
+    return (HYPOTHESIS_ORDER.index(name) if name in HYPOTHESIS_ORDER else len(HYPOTHESIS_ORDER), name)
+
+
+@dataclass(frozen=True)
+class HypothesisBar:
+    name: str
+    p: float            # posterior probability at the latest step (0 where that step did not score it)
+    current: bool       # the block set the controller adapts now
+
+
+@dataclass(frozen=True)
+class Diagnosis:
+    """What the controller thinks changed, at step `t`: one bar per hypothesis seen in the window."""
+
+    t: int
+    hypothesis: str
+    bars: tuple[HypothesisBar, ...]
+    since: int | None   # the step the current hypothesis took over (None: before the window)
+
+
+def diagnosis(recs: Sequence[StepRecord]) -> Diagnosis | None:
+    """The diagnosis bar of a window of records; None for a controller without a bank (no scores).
+
+    Rows: every hypothesis scored anywhere in the window, in HYPOTHESIS_ORDER, so rows do not come
+    and go while the bank opens and closes (a closed bank reports only its winner, at 1.0).
+    """
+    if not recs or recs[-1].hypothesis_scores is None:
+        return None
+    last = recs[-1]
+    names: set[str] = set()
+    for r in recs:
+        if r.hypothesis_scores:
+            names.update(r.hypothesis_scores)
+    cur = last.hypothesis or "none"
+    names.add(cur)
+    scores = last.hypothesis_scores or {}
+    bars = tuple(HypothesisBar(n, float(scores.get(n, 0.0)), n == cur) for n in sorted(names, key=hypothesis_key))
+    since = None
+    for prev, r in zip(reversed(recs[:-1]), reversed(recs), strict=False):
+        if prev.hypothesis != r.hypothesis:
+            since = r.t
+            break
+    return Diagnosis(last.t, cur, bars, since)
+
+
+def hypothesis_changes(recs: Sequence[StepRecord]) -> list[tuple[int, str]]:
+    """(t, new hypothesis) wherever the hypothesis differs from the step before, inside the window."""
+    return [(r.t, r.hypothesis or "none") for prev, r in zip(recs[:-1], recs[1:], strict=True)
+            if prev.hypothesis != r.hypothesis]
+
+
+def _pct(p: float) -> str:
+    if not math.isfinite(p):
+        return "–"
+    if p <= 0.0:
+        return "0 %"
+    return f"{100 * p:.1f} %" if p >= 0.001 else "<0.1 %"
+
+
+def diagnosis_html(d: Diagnosis | None, controller: str = "", note: str | None = None) -> str:
+    """The diagnosis bar as HTML for `gui.add_html` (inline styles only; names are escaped).
+
+    `d` None: greyed, with `note` if given, else "<controller> has no hypothesis bank"."""
+    import html
+
+    if d is None:
+        who = html.escape(controller) if controller else "this controller"
+        text = html.escape(note) if note is not None else f"No diagnosis: {who} has no hypothesis bank."
+        return f'<div data-diag="off" style="opacity:.55;font-size:13px;padding:2px 0">{text}</div>'
+    cur = html.escape(d.hypothesis)
+    what = "nothing (none)" if d.hypothesis == "none" else f"<b>{cur}</b>"
+    since = f" since t = {d.since}" if d.since is not None else ""
+    rows = [f'<div style="font-size:13px;margin:0 0 4px">Adapting {what}{since} · t = {d.t}</div>']
+    for b in d.bars:
+        w = max(0.0, min(1.0, b.p)) * 100 if math.isfinite(b.p) else 0.0
+        color, weight = (BLUE, 600) if b.current else ("#9aa4b2", 400)
+        rows.append(
+            f'<div data-hyp="{html.escape(b.name)}" data-p="{b.p!r}" style="display:flex;align-items:center;'
+            f'gap:6px;margin:2px 0;font-size:12px;font-weight:{weight}">'
+            f'<span style="width:36px">{html.escape(b.name)}</span>'
+            '<span style="flex:1;height:12px;background:#eef0f4;border-radius:3px;overflow:hidden">'
+            f'<span data-fill style="display:block;height:100%;width:{w:.2f}%;background:{color}"></span></span>'
+            f'<span style="width:52px;text-align:right;font-variant-numeric:tabular-nums">{_pct(b.p)}</span></div>')
+    rows.append('<div style="font-size:11px;opacity:.6;margin-top:3px">posterior P(hypothesis | window); '
+                "blue: the block set the controller adapts</div>")
+    return "\n".join(rows)
