@@ -61,12 +61,24 @@ def test_dynamics_change_is_explained_by_A(seed):
 
 @pytest.mark.parametrize("seed", [0, 1])
 def test_sensor_change_is_explained_by_C(seed):
-    C1 = C0 + np.array(DC_OBS)          # a non-uniform change of the sensor
+    # one channel loses gain: F = C A C^-1 moves (0.08), which no input-gain change reproduces. (The
+    # paper's obs-drift change C0 + dC nearly commutes with A1: F moves by 0.008 only, and B explains
+    # it almost as well; see test_obs_drift_change_is_nearly_an_input_gain_change.)
+    C1 = np.diag([0.6, 1.0]) @ C0
     bank, posts = _run(C1 @ A0 @ np.linalg.inv(C1), C1 @ B[:, 0], seed)
     assert bank.winner == "C"
     assert bank.active() == ("C",)
-    assert posts[-1]["C"] > 0.99
+    # B (a free input gain) explains the input-gain part of a sensor change too: C leads, B trails
+    assert posts[-1]["C"] > 0.8 and max(posts[-1], key=posts[-1].get) == "C"
     np.testing.assert_allclose(bank._c_est, C1, atol=0.05)   # and the fit finds the new sensor
+
+
+def test_obs_drift_change_is_nearly_an_input_gain_change():
+    """The equivalence the bank cannot resolve from data: C1 = I + dC moves F = C A1 C^-1 ten times less
+    than it moves G = C B0, so a free input gain (B, 2 numbers) fits about as well as C (4 numbers)."""
+    C1 = np.eye(2) + np.array(DC_OBS)
+    F1 = C1 @ A0 @ np.linalg.inv(C1)
+    assert np.abs(F1 - A0).max() < 0.01 < np.abs(C1 @ B[:, 0] - B[:, 0]).max()
 
 
 def _scripted(script, min_steps=30):
@@ -75,7 +87,7 @@ def _scripted(script, min_steps=30):
     bank = HypothesisBank(cfg)
     bank.start(_model(), np.zeros(2), 0)
     scores = {}
-    bank._fit = lambda: dict(scores)
+    bank.fit = lambda *data: dict(scores)
     t = 0
     out = []
     for n, sc in script:
