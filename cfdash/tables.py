@@ -9,10 +9,10 @@ same for `cfdash.simulate(...).to_pandas()`, `cfdash run --out`, `cfdash export`
     x_hat1, x_hat2, surprise, surprise_norm, surprise_smoothed, alpha, eta, cfi, drift, delta_norm,
     hypothesis, hypothesis_score_<name> (one per hypothesis, "none" first, then sorted),
     beta1, beta2, x_max1, x_max2, u_max, x_tight1, x_tight2, violation, qp_status, qp_iters, fallback,
-    filter_us, adapt_us, qp_build_us, qp_solve_us, total_us, shift
+    filter_us, adapt_us, qp_build_us, qp_solve_us, total_us, shifts
     [plan columns, only on request: plan_x1_<k>, plan_x2_<k>, plan_u_<k>, plan_beta1_<k>, plan_beta2_<k>, k = 1..N]
 
-`shift` is the JSON list of the shifts that apply at that step (null elsewhere): a scenario's own
+`shifts` is the JSON list of the shifts that apply at that step (null elsewhere): a scenario's own
 shifts in `cfdash.simulate` / `cfdash run` tables, the shifts injected live in a server run's. A hypothesis absent
 from a step's scores reads 0 there (the scores are posterior probabilities that sum to 1 over the
 hypotheses listed). Controllers without a hypothesis bank have no score columns and a null
@@ -56,8 +56,8 @@ def record_arrays(records: Sequence[StepRecord]) -> dict[str, np.ndarray]:
 
     Vectors keep their shape (`x`: (T, 2), `z_cov`: (T, nz, nz), `plan_x`: (T, N, 2) when the records
     carry plans); `bounds` and `timing` are flattened to `x_max`, `u_max`, `x_tight`, `filter_us`, ...;
-    `hypothesis_scores` to `hypothesis_score_<name>`; strings (`hypothesis`, `qp_status`, `shift`) are
-    object arrays (`shift`: the JSON of the record's `shifts`, None where it has none).
+    `hypothesis_scores` to `hypothesis_score_<name>`; strings (`hypothesis`, `qp_status`, `shifts`) are
+    object arrays (`shifts`: the JSON of the record's `shifts`, None where it has none).
     """
     T = len(records)
     f64 = lambda v: np.asarray(v, dtype=np.float64)
@@ -93,7 +93,7 @@ def record_arrays(records: Sequence[StepRecord]) -> dict[str, np.ndarray]:
     out["fallback"] = np.array([r.fallback for r in records], dtype=bool)
     for k in TIMING_FIELDS:
         out[k] = f64([getattr(r.timing, k) for r in records])
-    out["shift"] = np.array([json.dumps(r.shifts) if r.shifts else None for r in records], dtype=object)
+    out["shifts"] = np.array([json.dumps(r.shifts) if r.shifts else None for r in records], dtype=object)
     if T and all(r.plan is not None for r in records):
         plans = [r.plan for r in records]
         out["plan_x"] = f64([p.x for p in plans if p is not None])
@@ -119,7 +119,7 @@ def flat_columns(arrays: Mapping[str, np.ndarray], plan: bool = False) -> dict[s
     cols += [(k, v) for k, v in a.items() if k.startswith("hypothesis_score_")]
     cols += _vec("beta", a["beta"]) + _vec("x_max", a["x_max"]) + [("u_max", a["u_max"])]
     cols += _vec("x_tight", a["x_tight"])
-    cols += [(k, a[k]) for k in ("violation", "qp_status", "qp_iters", "fallback", *TIMING_FIELDS, "shift")]
+    cols += [(k, a[k]) for k in ("violation", "qp_status", "qp_iters", "fallback", *TIMING_FIELDS, "shifts")]
     if plan and "plan_x" in a:
         N = a["plan_x"].shape[1]
         for k in range(N):
@@ -219,5 +219,6 @@ def read_table(path: str, plan: bool = False) -> pa.Table:
     if ext == ".csv":
         import pyarrow.csv as pcsv
 
-        return pcsv.read_csv(path)
+        # an empty field is a null string (`hypothesis`, `shifts`), as the writer wrote it
+        return pcsv.read_csv(path, convert_options=pcsv.ConvertOptions(strings_can_be_null=True))
     return to_arrow(read_records(path), plan=plan)

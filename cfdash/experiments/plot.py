@@ -39,8 +39,8 @@ def _col(table: Any, name: str) -> np.ndarray | None:
 
 
 def shift_times(table: Any) -> list[int]:
-    """The steps at which shifts apply, from the `shift` column (JSON lists of shift events)."""
-    s, t = _col(table, "shift"), _col(table, "t")
+    """The steps at which shifts apply, from the `shifts` column (JSON lists of shift events)."""
+    s, t = _col(table, "shifts"), _col(table, "t")
     if s is None or t is None:
         return []
     out: set[int] = set()
@@ -79,8 +79,13 @@ def plot_table(table: Any, out: str, title: str | None = None, dpi: int = 120) -
     import matplotlib.pyplot as plt
 
     c = lambda n: _col(table, n)
-    t = c("t")
-    assert t is not None
+
+    def req(n: str) -> np.ndarray:   # checked above
+        v = _col(table, n)
+        assert v is not None
+        return v
+
+    t = req("t")
     fig, axes = plt.subplots(6, 1, figsize=(11, 14), sharex=True, height_ratios=[3, 2, 2, 2, 2.4, 1.8])
     shifts = shift_times(table)
 
@@ -107,9 +112,7 @@ def plot_table(table: Any, out: str, title: str | None = None, dpi: int = 120) -
     xh = c("x_hat1")
     if xh is not None:
         ax.plot(t, xh, color="#2ca02c", lw=0.9, alpha=0.8, label="x1 estimate")
-    x1 = c("x1")
-    assert x1 is not None
-    lim = max(1.2 * float(np.nanmax(np.abs(x1))), 1.2 * float(np.nanmax(np.abs(c("r")))), 0.1)
+    lim = max(1.2 * float(np.nanmax(np.abs(req("x1")))), 1.2 * float(np.nanmax(np.abs(req("r")))), 0.1)
     lim = bounds(ax, "1", lim)
     ax.set_ylim(-lim, lim)
     ax.set_ylabel("x1")
@@ -117,9 +120,7 @@ def plot_table(table: Any, out: str, title: str | None = None, dpi: int = 120) -
 
     ax = axes[1]
     ax.plot(t, c("x2"), color="k", lw=1.2, label="x2 (true, regulated to 0)")
-    x2 = c("x2")
-    assert x2 is not None
-    lim2 = bounds(ax, "2", max(1.3 * float(np.nanmax(np.abs(x2))), 0.1))
+    lim2 = bounds(ax, "2", max(1.3 * float(np.nanmax(np.abs(req("x2")))), 0.1))
     ax.set_ylim(-lim2, lim2)
     ax.set_ylabel("x2")
 
@@ -163,12 +164,12 @@ def plot_table(table: Any, out: str, title: str | None = None, dpi: int = 120) -
     ax.set_ylabel("CFI, P(hypothesis)")
 
     ax = axes[5]
-    for i, color in (("1", "#1f77b4"), ("2", "#2ca02c")):
-        xm, xt = c(f"x_max{i}"), c(f"x_tight{i}")
+    for j, color in (("1", "#1f77b4"), ("2", "#2ca02c")):
+        xm, xt = c(f"x_max{j}"), c(f"x_tight{j}")
         if xt is not None:
-            ax.plot(t, xt, color=color, lw=1.1, label=f"x_tight{i} = x_max{i} - beta{i}")
+            ax.plot(t, xt, color=color, lw=1.1, label=f"x_tight{j} = x_max{j} - beta{j}")
         if xm is not None:
-            ax.plot(t, xm, color=color, lw=0.8, ls="--", alpha=0.7, label=f"x_max{i}")
+            ax.plot(t, xm, color=color, lw=0.8, ls="--", alpha=0.7, label=f"x_max{j}")
     ax.set_ylabel("tightened bounds")
     ax.set_xlabel("step t")
 
