@@ -31,7 +31,7 @@ from cfdash.core import registry
 from cfdash.core.records import RunSpec
 from cfdash.core.scenario import A1, A2, ScenarioError, parse_shift
 
-from .errors import ConflictError, RunLimitError, UnknownRun
+from .errors import ConflictError, RunLimitError, StorageError, UnknownRun, storage_error
 from .manager import RunManager
 from .routes import controllers, health, runs, scenarios, tables
 from .schemas import field_path
@@ -110,6 +110,15 @@ def install_error_handlers(app: FastAPI) -> None:
     @app.exception_handler(ScenarioError)
     async def _scenario(request: Request, exc: ScenarioError) -> JSONResponse:
         return _error(422, str(exc), exc.field)
+
+    @app.exception_handler(StorageError)
+    async def _storage(request: Request, exc: StorageError) -> JSONResponse:
+        return _error(exc.status, str(exc), "data_dir")
+
+    @app.exception_handler(OSError)
+    async def _os(request: Request, exc: OSError) -> JSONResponse:   # a file of the data dir
+        err = storage_error(exc, "a file of the data dir")
+        return _error(err.status, str(err), "data_dir")
 
     @app.exception_handler(ValueError)
     async def _value(request: Request, exc: ValueError) -> JSONResponse:

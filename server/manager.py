@@ -34,8 +34,8 @@ from cfdash.core.records import RunSpec
 
 from . import archive
 from .commands import COMMANDS, Command, Stop
-from .errors import ConflictError, RunLimitError, UnknownRun
-from .limits import COMMAND_TIMEOUT_S, DEFAULT_MAX_RUNS, MAX_HISTORY, MAX_SUBSCRIBERS
+from .errors import ConflictError, RunLimitError, StorageFull, StorageUnavailable, UnknownRun, storage_error
+from .limits import COMMAND_TIMEOUT_S, DEFAULT_MAX_RUNS, MAX_HISTORY, MAX_SUBSCRIBERS, MIN_FREE_BYTES
 from .run import ACTIVE, FINAL, Callback, Run
 from .schemas import controller_name, run_spec
 from .worker import Cycle, Pending, Worker
@@ -119,20 +119,49 @@ class RunManager:
         run.live_url = run.recorder.live_url
 
     def _close_files(self, run: Run, state: str | None = None, write_summary: bool = True) -> None:
-        """Close the recording (footer), the telemetry file, write the summary. Idempotent."""
+        """Close the recording (footer), the telemetry file, write the summary. Idempotent, and
+        never raises: each part is closed whatever the others did (a full disk, a stalled one)."""
         rec, run.recorder = run.recorder, None
         if rec is not None:
             try:
                 rec.close()
-            except Exception:   # the telemetry and the summary must still be closed and written
+            except OSError as e:   # the telemetry and the summary must still be closed and written
+                log.error("run %s: closing the recording failed: %s", run.id, e)
+            except Exception:
                 log.exception("run %s: closing the recording failed", run.id)
-        run.store.close()
+        try:
+            run.store.close()
+        except OSError as e:
+            log.error("run %s: closing the telemetry failed: %s", run.id, e)
         if run.grpc_port is not None:
             with self._lock:
                 self._free_ports.append(run.grpc_port)
             run.grpc_port = None
         if write_summary:
             archive.write_summary(run, state)
+
+    def _check_storage(self) -> None:
+        """Refuse a new run up front when the data dir is gone (503) or nearly full (507)."""
+        if not os.path.isdir(self.data_dir):
+            raise StorageUnavailable(f"data_dir: {self.data_dir} is missing (was it removed?)")
+        try:
+            st = os.statvfs(self.data_dir)
+        except OSError as e:
+            raise storage_error(e, self.data_dir) from None
+        free = st.f_bavail * st.f_frsize
+        if free < MIN_FREE_BYTES:
+            raise StorageFull(f"data_dir: disk full, {free} bytes free in {self.data_dir} "
+                              f"(a new run needs {MIN_FREE_BYTES})")
+
+    def storage_status(self) -> str:
+        """"ok", "full" or "unavailable" (GET /health)."""
+        try:
+            self._check_storage()
+        except StorageFull:
+            return "full"
+        except StorageUnavailable:
+            return "unavailable"
+        return "ok"
 
     def _worker_done(self, w: Worker) -> None:
         with self._lock:
@@ -176,6 +205,7 @@ class RunManager:
                                     "stop one (POST /runs/{id}/stop) and retry")
             # Everything that can fail (files, the summary, the thread) happens before the run is
             # registered: a refused run leaves nothing behind, holds no slot, lists nowhere.
+            self._check_storage()
             runs: list[Run] = []
             try:
                 for s in specs:
@@ -192,11 +222,13 @@ class RunManager:
                     self._runs[r.id] = r
                     self._workers[r.id] = w
                 w.start()
-            except BaseException:
+            except BaseException as e:
                 for r in runs:
                     self._runs.pop(r.id, None)
                     self._workers.pop(r.id, None)
                     self._discard(r)
+                if isinstance(e, OSError):
+                    raise storage_error(e, "the files of a new run") from None
                 raise
         return [r.id for r in runs]
 
@@ -281,13 +313,21 @@ class RunManager:
 
     def telemetry_json(self, run_id: str, since: int = 0, limit: int = 1000) -> builtins.list[str]:
         """The same records, each already encoded as JSON (what the HTTP API sends)."""
-        return self._get(run_id).store.read(since, limit)
+        run = self._get(run_id)
+        try:
+            return run.store.read(since, limit)
+        except OSError as e:
+            raise storage_error(e, f"the telemetry file of run {run.id}") from None
 
     def recording_path(self, run_id: str) -> str:
-        """The run's .rrd path (the file may still be growing while the run is active)."""
+        """The run's .rrd path (the file may still be growing while the run is active); 503 when the
+        file is gone (a removed data dir)."""
         run = self._get(run_id)
         if not self.record:
             raise ConflictError("this service runs without recordings")
+        if not os.path.exists(run.files.recording):
+            raise StorageUnavailable(f"data_dir: the recording file of run {run.id} is missing "
+                                     "(was the data dir removed?)")
         return run.files.recording
 
     def flush_recording(self, run_id: str) -> None:
@@ -326,5 +366,8 @@ class RunManager:
             runs = list(self._runs.values())
         for r in runs:
             if r.state in ACTIVE:   # a worker that did not stop in time (a long step): close anyway
-                r.set_state("stopped", "service stopped",
-                            before_publish=functools.partial(self._close_files, r, "stopped"))
+                try:
+                    r.set_state("stopped", "service stopped",
+                                before_publish=functools.partial(self._close_files, r, "stopped"))
+                except Exception:   # the service must still end
+                    log.exception("run %s: closing at shutdown failed", r.id)

@@ -197,6 +197,7 @@ class Health(BaseModel):
     panel_port: int | None
     rerun_web_url: str | None = None
     auth: bool
+    storage: Literal["ok", "full", "unavailable"] = "ok"
 
 
 class ScenarioInfo(BaseModel):

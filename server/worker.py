@@ -20,7 +20,7 @@ from typing import Any
 from cfdash.core.scenario import Shift
 
 from .commands import Command, InjectShift, Pause, Resume, Stop
-from .errors import ConflictError
+from .errors import ConflictError, StorageError, describe
 from .limits import MAX_LAG_S
 from .run import ACTIVE, Run
 
@@ -201,8 +201,11 @@ class Worker(threading.Thread):
                         self._next = now
                     self._wait(self._next)
         except Exception as e:   # a crash marks the run failed, never the service
-            final, error = "failed", f"{type(e).__name__}: {e}"
-            log.exception("run %s failed", self.runs[0].id)
+            final, error = "failed", describe(e)
+            if isinstance(e, (OSError, StorageError)):   # a storage fault, not a bug: no traceback
+                log.error("run %s failed: %s", self.runs[0].id, error)
+            else:
+                log.exception("run %s failed", self.runs[0].id)
         finally:
             self._finish(final, error)
 

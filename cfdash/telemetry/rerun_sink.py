@@ -327,8 +327,11 @@ class RerunSink:
         """Send the buffered steps now (the file is written by Rerun's own batcher shortly after)."""
         with self._lock:
             if not self._closed:
-                self._send_locked()
-                self._rec.flush(timeout_sec=5.0)
+                try:
+                    self._send_locked()
+                    self._rec.flush(timeout_sec=5.0)
+                except RuntimeError as e:   # e.g. a full disk: the errno back
+                    raise _os_error(e) from e
 
     @property
     def steps_logged(self) -> int:

@@ -12,6 +12,7 @@ and the SSE stream send. One writer thread calls `append`; any thread may call `
 
 from __future__ import annotations
 
+import errno
 import os
 import threading
 import time
@@ -109,6 +110,10 @@ class TelemetryStore:
     def _flush_locked(self) -> None:
         if not self._closed:
             self._f.flush()
+            # On Linux a removed file (or data dir) still takes writes, into nothing: say so instead.
+            if os.fstat(self._f.fileno()).st_nlink == 0:
+                raise FileNotFoundError(errno.ENOENT, "the telemetry file was removed (was the data dir removed?)",
+                                        self.path)
         self._flushed_count = self._count
         self._last_flush = time.monotonic()
 
@@ -142,16 +147,48 @@ class TelemetryStore:
         return out
 
     def close(self) -> None:
-        """Flush and close the file; reads keep working from the file. Idempotent."""
+        """Flush and close the file; reads keep working from the file. Idempotent.
+
+        The file is closed even when the last write fails (a full disk): the error is raised after,
+        and the records that could not be written are no longer counted."""
         with self._lock:
             if self._closed:
                 return
-            self._f.flush()
+            err: OSError | None = None
             try:
-                os.fsync(self._f.fileno())
-            except OSError:
-                pass
-            self._f.close()
-            self._flushed_count = self._count
+                self._f.flush()
+            except OSError as e:
+                err = e
+            else:
+                try:
+                    os.fsync(self._f.fileno())
+                except OSError as e:   # a file that cannot be synced (EINVAL) is still written
+                    if e.errno not in (errno.EINVAL, errno.EOPNOTSUPP):
+                        err = e
+            try:
+                self._f.close()
+            except OSError as e:
+                err = err or e
             self._closed = True
             self._ring.clear()
+            if err is not None:   # count what the file holds: whole lines only
+                self._recount_locked()
+            self._flushed_count = self._count
+        if err is not None:
+            raise err
+
+    def _recount_locked(self) -> None:
+        count = pos = 0
+        index = array("q")
+        try:
+            with open(self.path, "rb") as f:
+                for line in f:
+                    if not line.endswith(b"\n"):
+                        break
+                    if count % self.index_every == 0:
+                        index.append(pos)
+                    pos += len(line)
+                    count += 1
+        except OSError:
+            pass
+        self._count, self._pos, self._index = min(count, self._count), pos, index

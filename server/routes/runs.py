@@ -132,6 +132,8 @@ async def stream(run_id: RunIdDep, manager: ManagerDep,
     """
     if since is None and last_event_id is not None and re.fullmatch(r"[0-9]{1,18}", last_event_id.strip()):
         since = int(last_event_id.strip()) + 1
+    if since is not None:   # a storage fault is answered (503) before the 200 goes out
+        await asyncio.to_thread(manager.telemetry_json, run_id, since, 1)
     if manager.subscriber_count(run_id) >= MAX_SUBSCRIBERS:   # refuse before the 200 goes out
         raise RunLimitError(f"run {run_id} already has {MAX_SUBSCRIBERS} open streams; close one")
     return EventSourceResponse(_events(manager, run_id, since),
@@ -205,8 +207,6 @@ def recording(run_id: RunIdDep, manager: ManagerDep) -> Response:
     """The .rrd file; for an active run, what has been written so far (readable, footer added at the end)."""
     path = manager.recording_path(run_id)
     manager.flush_recording(run_id)
-    if not os.path.exists(path):
-        raise HTTPException(404, f"run_id: run {run_id!r} has no recording file")
     size = os.path.getsize(path)
 
     def chunks() -> Iterator[bytes]:   # exactly `size` bytes, even while the file grows

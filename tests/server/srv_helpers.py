@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import shutil
 import signal
 import socket
 import subprocess
@@ -41,11 +42,22 @@ class LiveServer:
         return httpx.Client(base_url=self.base, timeout=kw.pop("timeout", 30), **kw)
 
 
-def start_server(data_dir: Path, *extra: str, env: dict | None = None) -> LiveServer:
+def tmpfs_wrap(mount_point: Path, size: str) -> list[str] | None:
+    """A command prefix that runs the server with a fresh tmpfs of `size` mounted on `mount_point`
+    (a real small disk, in a user and mount namespace of its own), or None where unshare cannot."""
+    probe = subprocess.run(["unshare", "-rm", "sh", "-c", f"mount -t tmpfs -o size=64k tmpfs {mount_point}"],
+                           capture_output=True, timeout=30) if shutil.which("unshare") else None
+    if probe is None or probe.returncode != 0:
+        return None
+    return ["unshare", "-rm", "sh", "-c", f'mount -t tmpfs -o size={size} tmpfs {mount_point} && exec "$0" "$@"']
+
+
+def start_server(data_dir: Path, *extra: str, env: dict | None = None, wrap: list[str] | None = None,
+                 panel: bool = False, log: Path | None = None) -> LiveServer:
     port = free_port()
-    log = data_dir.parent / f"serve-{port}.log"
-    cmd = [sys.executable, "-m", "cfdash.cli", "serve", "--host", "127.0.0.1", "--port", str(port),
-           "--no-panel", "--data-dir", str(data_dir), *extra]
+    log = log or data_dir.parent / f"serve-{port}.log"
+    cmd = [*(wrap or []), sys.executable, "-m", "cfdash.cli", "serve", "--host", "127.0.0.1", "--port", str(port),
+           *(() if panel else ("--no-panel",)), "--data-dir", str(data_dir), *extra]
     proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=open(log, "w"),
                             env={**os.environ, **(env or {})}, start_new_session=True)
     base = f"http://127.0.0.1:{port}"

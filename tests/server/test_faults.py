@@ -87,3 +87,96 @@ def test_recorded_runs_leave_no_threads_behind(tmp_path):
                 pytest.fail(f"grpc={grpc}: {_threads() - base} more threads after 20 runs")
         finally:
             m.shutdown()
+
+
+class _FullFile:
+    """A file object that takes `room` writes, then fails as a full disk does (ENOSPC)."""
+
+    def __init__(self, f, room: int):
+        self.f, self.room = f, room
+
+    def write(self, data):
+        import errno
+
+        self.room -= 1
+        if self.room < 0:
+            raise OSError(errno.ENOSPC, "No space left on device")
+        return self.f.write(data)
+
+    def flush(self):
+        if self.room < 0:
+            import errno
+
+            raise OSError(errno.ENOSPC, "No space left on device")
+        return self.f.flush()
+
+    def __getattr__(self, name):
+        return getattr(self.f, name)
+
+
+def test_enospc_fails_the_run_with_its_error_and_new_runs_get_507(make_client, monkeypatch):
+    """Item 3, in process: the telemetry file fails with ENOSPC after 40 records: the run fails
+    saying "disk full", its files are closed anyway, and with the disk (seen as) full POST /runs
+    is a 507 naming the data dir, not a 500."""
+    import os
+
+    from cfdash.telemetry import store as store_mod
+
+    class FullStore(store_mod.TelemetryStore):
+        def __init__(self, path, **kw):
+            super().__init__(path, **kw)
+            self._f = _FullFile(self._f, 40)
+
+    import server.run as run_mod
+    monkeypatch.setattr(run_mod, "TelemetryStore", FullStore)
+    c = make_client()
+    rid = c.post("/runs", json={"scenario": "nominal", "controller": "nominal", "steps": None}).json()["id"]
+    run = wait_for(lambda: (j := c.get(f"/runs/{rid}").json())["state"] != "running" and j)
+    assert run["state"] == "failed" and run["error"].startswith("disk full"), run
+    assert c.get(f"/runs/{rid}/telemetry").status_code == 200
+    real = os.statvfs
+
+    class Full:
+        def __init__(self, st):
+            self.f_bavail, self.f_frsize = 3, st.f_frsize
+
+    monkeypatch.setattr(os, "statvfs", lambda p: Full(real(p)))
+    r = c.post("/runs", json={"scenario": "nominal", "controller": "nominal", "steps": 20})
+    assert r.status_code == 507 and r.json()["field"] == "data_dir" and "disk full" in r.json()["detail"], r.text
+    assert c.get("/health").json()["storage"] == "full"
+
+
+def test_a_hanging_recording_close_holds_neither_the_run_nor_the_service(tmp_path, monkeypatch):
+    """Item 3: Rerun's disconnect blocking forever (as on a stalled disk): the stop still returns,
+    the run ends stopped, shutdown ends. Before: the worker hung in disconnect for good."""
+    import threading
+
+    from cfdash.telemetry import rerun_sink
+    from server.commands import Stop
+    from server.manager import RunManager
+
+    monkeypatch.setattr(rerun_sink.RerunSink, "close_timeout_s", 0.5, raising=False)
+    m = RunManager(str(tmp_path))
+    rid = m.create({"scenario": "abrupt", "steps": None, "rate_hz": 100})[0]
+    wait_for(lambda: m.get(rid)["t"] > 5)
+    sink = m._get(rid).recorder
+    real = sink._rec
+
+    class Hangs:
+        def __getattr__(self, name):
+            return getattr(real, name)
+
+        def disconnect(self):
+            threading.Event().wait()
+
+    sink._rec = Hangs()
+    t = threading.Thread(target=m.command, args=(rid, Stop()), daemon=True)
+    t.start()
+    t.join(15)
+    assert not t.is_alive(), "stop hung in the recording's close"
+    assert m.get(rid)["state"] == "stopped"
+    s = threading.Thread(target=m.shutdown, daemon=True)
+    s.start()
+    s.join(15)
+    assert not s.is_alive()
+    real.disconnect()

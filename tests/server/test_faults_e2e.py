@@ -1,0 +1,77 @@
+"""Faults against a real `cfdash serve` (uvicorn on 127.0.0.1, a separate process): a full disk, a
+removed data dir, ... (issue 11). Each test failed on the code before its fix."""
+
+from __future__ import annotations
+
+import shutil
+import signal
+import time
+
+import pytest
+from srv_helpers import start_server, stop_server, tmpfs_wrap, wait_for
+
+STORAGE = (503, 507)
+
+
+def _no_500(srv) -> None:
+    log = srv.log.read_text()
+    assert '" 500' not in log and "Exception in ASGI application" not in log, log[-3000:]
+
+
+def _stops_cleanly(srv) -> None:
+    t0 = time.monotonic()
+    rc = stop_server(srv, signal.SIGTERM)
+    assert time.monotonic() - t0 < 10 and rc in (0, -signal.SIGTERM), srv.log.read_text()[-3000:]
+    assert "Application shutdown complete" in srv.log.read_text()
+
+
+def test_full_disk_fails_the_run_refuses_new_ones_with_507_and_stops_cleanly(tmp_path):
+    """Items 3 and 13 (targets): a real 3 MiB tmpfs as the data dir; a full-speed recorded run fills it."""
+    mnt = tmp_path / "mnt"
+    mnt.mkdir()
+    wrap = tmpfs_wrap(mnt, "3m")
+    if wrap is None:
+        pytest.skip("no unshare/tmpfs here")
+    srv = start_server(mnt / "data", "--no-demo", wrap=wrap)
+    try:
+        c = srv.client()
+        r = c.post("/runs", json={"scenario": "abrupt", "controller": "nominal", "steps": None, "rate_hz": None})
+        assert r.status_code == 201, r.text
+        rid = r.json()["id"]
+        run = wait_for(lambda: (j := c.get(f"/runs/{rid}").json())["state"] != "running" and j, timeout=60)
+        assert run["state"] == "failed" and "disk full" in run["error"], run
+        r = c.post("/runs", json={"scenario": "nominal", "controller": "nominal", "steps": 20})
+        assert r.status_code == 507 and r.json()["field"] == "data_dir" and "disk full" in r.json()["detail"], r.text
+        assert c.get("/health").json()["storage"] == "full"
+        assert c.get("/runs").status_code == 200 and c.get(f"/runs/{rid}").status_code == 200
+        for path in (f"/runs/{rid}/telemetry", f"/runs/{rid}/recording.rrd", f"/runs/{rid}/stream?since=0"):
+            assert c.get(path).status_code in (200, *STORAGE), path
+        assert c.post(f"/runs/{rid}/stop").status_code == 409
+        _no_500(srv)
+    finally:
+        _stops_cleanly(srv)
+
+
+def test_removed_data_dir_fails_the_run_and_answers_503(tmp_path):
+    """Item 4: the data dir removed mid-run: the run fails saying so, routes that need the disk say
+    503 naming it, the rest answer, the service stops cleanly."""
+    data = tmp_path / "data"
+    srv = start_server(data, "--no-demo")
+    try:
+        c = srv.client()
+        rid = c.post("/runs", json={"scenario": "abrupt", "steps": None, "rate_hz": 100}).json()["id"]
+        wait_for(lambda: c.get(f"/runs/{rid}").json()["t"] > 20)
+        shutil.rmtree(data)
+        run = wait_for(lambda: (j := c.get(f"/runs/{rid}").json())["state"] != "running" and j, timeout=20)
+        assert run["state"] == "failed" and "removed" in run["error"], run
+        r = c.post("/runs", json={"scenario": "nominal", "controller": "nominal", "steps": 20})
+        assert r.status_code == 503 and r.json()["field"] == "data_dir", r.text
+        r = c.get(f"/runs/{rid}/recording.rrd")
+        assert r.status_code == 503 and "missing" in r.json()["detail"], r.text
+        for path in (f"/runs/{rid}/telemetry", f"/runs/{rid}/stream?since=0"):
+            assert c.get(path).status_code in (200, 503), path
+        assert c.get("/health").json()["storage"] == "unavailable"
+        assert c.get("/runs").status_code == 200
+        _no_500(srv)
+    finally:
+        _stops_cleanly(srv)
