@@ -127,7 +127,14 @@ def cmd_compare(args: argparse.Namespace) -> int:
     except ValueError as e:
         raise CliError(str(e) if str(e).startswith("--seeds") else f"--seeds: {e}") from None
     _check_steps(sc, args.steps, "compare")
-    res = compare(sc, ctrls, seeds, args.model, args.steps, workers=args.workers, progress=not args.quiet)
+    from .experiments.jobs import JobsFailed, backend_options, report_failures
+
+    try:
+        res = compare(sc, ctrls, seeds, args.model, args.steps, progress=not args.quiet, **backend_options(args))
+    except JobsFailed as e:
+        report_failures(e.failed, "cfdash compare")
+        print(f"cfdash compare: error: {e}", file=sys.stderr)
+        return 1
     print(json.dumps(res) if args.json else format_table(res))
     return 0
 
@@ -178,7 +185,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help=f"comma-separated controllers (default cf,nominal,robust,oracle) from: "
                         f"{', '.join(controller_names())}")
     p.add_argument("--seeds", default="0-9", help="seeds: a range 0-9 (default), a list 0,3,5, or both 0-2,7")
-    p.add_argument("--workers", type=int, default=1, help="local processes (default 1)")
+    p.add_argument("--workers", type=int, default=1, help="local processes, or CPUs of a local Ray (default 1)")
+    from .experiments.jobs import add_backend_arguments
+
+    add_backend_arguments(p)
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=cmd_compare)
     p = sub.add_parser("export", help="convert a recorded run to the per-step table",

@@ -1,13 +1,13 @@
-"""Compare controllers on the same seeds (SPEC section 5), on a local process pool.
+"""Compare controllers on the same seeds (SPEC section 5), on the job runner (local pool or Ray).
 
 Each (controller, seed) run is independent and deterministic: the plant noise depends only on the
-seed, so every controller meets the same noise. Results are ordered by seed whatever the pool does.
+seed, so every controller meets the same noise. Results are ordered by seed whatever the backend does.
+A run that still fails after its retries fails the comparison (`jobs.JobsFailed`), after all runs.
 """
 
 from __future__ import annotations
 
 from collections.abc import Iterable
-from concurrent.futures import ProcessPoolExecutor
 from typing import Any
 
 import numpy as np
@@ -15,7 +15,9 @@ import numpy as np
 from ..core.metrics import METRIC_KEYS
 from ..core.registry import run_closed_loop
 from ..core.scenario import Scenario
-from .workers import progress_bar
+from .jobs import Job, JobsFailed, run_jobs
+
+TASK = "cfdash.experiments.compare:metrics_task"
 
 
 def _seed(word: str, part: str) -> int:
@@ -48,9 +50,9 @@ def parse_seeds(text: str) -> list[int]:
     return out
 
 
-def _one(args: tuple[Scenario, str, str, int, int | None]) -> dict:
-    sc, ctrl, model, seed, steps = args
-    return run_closed_loop(sc, ctrl, model, seed, steps).metrics
+def metrics_task(job: Job) -> dict:
+    """compare's task: the SPEC section-4 metrics of one run."""
+    return run_closed_loop(job.scenario, job.controller, job.model, job.seed, job.steps).metrics
 
 
 COUNT_KEYS = ("violations", "qp_failures")
@@ -84,26 +86,23 @@ def mean_metrics(per_seed: list[dict]) -> dict:
 
 
 def compare(scenario: Scenario, controllers: Iterable[str], seeds: list[int], model: str = "linear",
-            steps: int | None = None, workers: int = 1, progress: bool = True) -> dict:
-    """{"scenario", "seeds", "controllers": {NAME: {"mean", "per_seed"}}} (SPEC section 5)."""
+            steps: int | None = None, workers: int = 1, progress: bool = True, backend: str = "local",
+            ray_address: str | None = None, runtime_env: dict | None = None, retries: int = 2) -> dict:
+    """{"scenario", "seeds", "controllers": {NAME: {"mean", "per_seed"}}} (SPEC section 5).
+
+    Raises `JobsFailed` (with the failed results) when a run still fails after `retries`.
+    """
     controllers = list(controllers)
-    jobs = [(scenario, c, model, s, steps) for c in controllers for s in seeds]
-    results: list[dict] = []
-    bar = progress_bar(len(jobs), "compare", progress)
-    if workers > 1:
-        with ProcessPoolExecutor(max_workers=workers) as ex:
-            for m in ex.map(_one, jobs):
-                results.append(m)
-                bar.update(1)
-    else:
-        for j in jobs:
-            results.append(_one(j))
-            bar.update(1)
-    bar.close()
+    jobs = {(c, s): Job(TASK, scenario, c, model, s, steps) for c in controllers for s in seeds}
+    done = {r.job.key: r for r in run_jobs(jobs.values(), backend=backend, workers=workers, ray_address=ray_address,
+                                           runtime_env=runtime_env, retries=retries, progress=progress,
+                                           desc="compare")}
+    failed = [r for r in done.values() if not r.ok]
+    if failed:
+        raise JobsFailed(failed, len(done))
     out: dict[str, Any] = {"scenario": scenario.name, "model": model, "seeds": list(seeds), "controllers": {}}
-    n = len(seeds)
-    for i, c in enumerate(controllers):
-        per = results[i * n:(i + 1) * n]
+    for c in controllers:
+        per = [done[jobs[(c, s)].key].value for s in seeds]
         out["controllers"][c] = {"mean": mean_metrics(per), "per_seed": per}
     return out
 

@@ -1,6 +1,7 @@
 """`cfdash reproduce`: the paper's Sec. V figures, metrics with 95 % CIs, claims, ablations, recordings.
 
-    cfdash reproduce --out DIR [--seeds 0-19] [--model linear|deep] [--workers N]
+    cfdash reproduce --out DIR [--seeds 0-19] [--model linear|deep] [--workers N] [--backend local|ray]
+                     [--ray-address ADDR] [--ray-runtime-env JSON] [--retries N] [--resume]
 
 Runs every registered controller on the paper's scenarios (abrupt, obs-drift, gradual) and on the
 safety-active `abrupt-tight`, each on the same seeds, then writes into DIR:
@@ -13,6 +14,11 @@ safety-active `abrupt-tight`, each on the same seeds, then writes into DIR:
 
 Every claim's verdict is computed from the measured numbers by the rule printed next to it
 (`claims`); nothing is written by hand. Metrics are judged on the TRUE state.
+
+The runs go through the job runner (`jobs`, local pool or Ray); each finished run is appended to
+`DIR/journal.jsonl`, and `--resume` skips the runs already there. A run that still fails after its
+retries stops the command (exit 1) before anything is written. The recordings always run locally
+(they write files into DIR).
 """
 
 from __future__ import annotations
@@ -46,7 +52,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--out", required=True, help="output folder (figures, results.md, results.json, rrd/)")
     p.add_argument("--seeds", default="0-19", help="seeds, e.g. 0-19 (default) or 0,3,5")
     p.add_argument("--model", default="linear", choices=["linear", "deep"], help="latent model family")
-    p.add_argument("--workers", type=int, default=2, help="local processes (default 2)")
+    p.add_argument("--workers", type=int, default=2, help="local processes, or CPUs of a local Ray (default 2)")
+    from .jobs import add_backend_arguments
+
+    add_backend_arguments(p, resume=True)
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.add_argument("--no-rrd", action="store_true", help="skip the seed-0 Rerun recordings")
     p.add_argument("--update-readme", default=None, metavar="README",
@@ -78,6 +87,20 @@ class TraceSink:
             c["s_raw"].append(rec.surprise); c["s_norm"].append(rec.surprise_norm)
             c["alpha"].append(rec.alpha); c["cfi"].append(rec.cfi)
             c["xt1"].append(b.x_tight[0]); c["xt2"].append(b.x_tight[1])
+
+
+TRACED_TASK = "cfdash.experiments.reproduce:traced_task"
+RECORDING_TASK = "cfdash.experiments.reproduce:recording_task"
+
+
+def traced_task(job: Any) -> dict:
+    """The runner's task: `run_traced` of a `jobs.Job` whose extra is (keep_trace,)."""
+    return run_traced((job.scenario, job.controller, job.model, job.seed, bool(job.extra[0])))
+
+
+def recording_task(job: Any) -> str:
+    """The runner's task: `run_recording` of a `jobs.Job` whose extra is (path,)."""
+    return run_recording((job.scenario, job.controller, job.model, job.seed, job.extra[0]))
 
 
 def run_traced(job: tuple) -> dict:
@@ -481,15 +504,14 @@ def main(args: argparse.Namespace) -> int:
     from ..core.registry import controller_names, get_scenario
     from . import figures
     from .compare import format_seeds, parse_seeds
-    from .sweep import run_jobs, warm_models
+    from .jobs import Job, Stats, backend_options, report_failures, run_jobs
 
     logging.basicConfig(level=logging.INFO, format="reproduce: %(message)s", stream=sys.stderr)
     try:
         seeds = parse_seeds(args.seeds)
     except ValueError as e:
         raise ValueError(str(e) if str(e).startswith("--seeds") else f"--seeds: {e}") from None
-    if args.workers < 1:
-        raise ValueError(f"--workers: must be >= 1, got {args.workers}")
+    opts = backend_options(args)
     if args.steps is not None and args.steps < 30:
         raise ValueError("--steps: must be >= 30")
     t_start = time.perf_counter()
@@ -509,26 +531,33 @@ def main(args: argparse.Namespace) -> int:
         stored = figures.load_traces(os.path.join(out, "traces.npz"))
         write_outputs(out, scenarios, old["scenarios"], stored, old["meta"], old["rrd"], args.update_readme)
         return 0
-    warm_models(list(scenarios.values()), [args.model])
     need = figures.traced_runs()
     ctrls = controller_names()
-    jobs = [(scenarios[s], c, args.model, seed, c in need.get(s, ()))
+    jobs = [Job(TRACED_TASK, scenarios[s], c, args.model, seed, None, (c in need.get(s, ()),))
             for s in TABLE_SCENARIOS for c in ctrls for seed in seeds]
-    jobs.sort(key=lambda j: 0 if j[1].startswith("cf") else 1)  # the slowest first: a better-balanced pool
-    start = "spawn" if args.model == "deep" else None
-    results = run_jobs(run_traced, jobs, workers=args.workers, progress=not args.quiet, desc="reproduce",
-                       start_method=start)
+    jobs.sort(key=lambda j: 0 if j.controller.startswith("cf") else 1)  # the slowest first: better balanced
+    stats = Stats()
+    journal = args.journal or os.path.join(out, "journal.jsonl")
+    done = {r.job.key: r for r in run_jobs(jobs, **opts, journal=journal, resume=args.resume,
+                                           progress=not args.quiet, desc="reproduce", stats=stats)}
+    log.info("%s", stats.summary("runs"))
+    failed = [r for r in done.values() if not r.ok]
+    if failed:
+        report_failures(failed, "reproduce")
+        log.error("%d of %d runs failed after retries; nothing written (--resume reruns only those)",
+                  len(failed), len(done))
+        return 1
     raw: dict[tuple[str, str], list[dict]] = {}
     for s in TABLE_SCENARIOS:
         for c in ctrls:
             raw[(s, c)] = [None] * len(seeds)  # type: ignore[list-item]
-    for j, r in zip(jobs, results, strict=True):
-        raw[(j[0].name, j[1])][seeds.index(j[3])] = r
+    for j in jobs:
+        raw[(j.scenario.name, j.controller)][seeds.index(j.seed)] = done[j.key].value
     traces: dict[str, dict[str, dict[str, np.ndarray]]] = {}
     for (s, c), runs in raw.items():
         if runs[0]["trace"] is not None:
             traces.setdefault(s, {})[c] = {k: np.stack([r["trace"][k] for r in runs]) for k in TRACE_FIELDS}
-    del results
+    del done
     agg = aggregate(scenarios, seeds, raw)
     figures.save_traces(os.path.join(out, "traces.npz"), traces)
     rrd = _recordings(out, scenarios, args) if not args.no_rrd else {s: None for s in TABLE_SCENARIOS}
@@ -536,6 +565,7 @@ def main(args: argparse.Namespace) -> int:
     cmd = "cfdash reproduce " + " ".join(sys.argv[2:]) if len(sys.argv) > 2 and sys.argv[1] == "reproduce" else \
         f"cfdash reproduce --out {args.out} --seeds {args.seeds} --model {args.model} --workers {args.workers}"
     meta = {"model": args.model, "seeds": seeds, "seeds_text": format_seeds(seeds), "workers": args.workers,
+            "backend": args.backend, "resumed": stats.resumed,
             "runs": len(jobs), "wall_s": wall, "steps": args.steps, "delta": DELTA, "command": cmd,
             "generated": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
             "machine": f"{platform.machine()} {os.cpu_count()} cores, Python {platform.python_version()}"}
@@ -563,18 +593,22 @@ def write_outputs(out: str, scenarios: dict, agg: dict, traces: dict, meta: dict
 
 
 def _recordings(out: str, scenarios: dict, args: argparse.Namespace) -> dict[str, str | None]:
-    """Seed-0 cf recording per scenario; None for all (with a warning) when the recordings fail."""
-    from .sweep import run_jobs
+    """Seed-0 cf recording per scenario, always on the local backend (the files go into DIR); None for a
+    recording that failed (with a warning): a recording is a by-product, never a reason to lose results."""
+    from .jobs import Job, run_jobs
 
     os.makedirs(os.path.join(out, "rrd"), exist_ok=True)
-    jobs = [(sc, "cf", args.model, 0, os.path.join(out, "rrd", f"{n}-cf-seed0.rrd")) for n, sc in scenarios.items()]
-    try:
-        paths = run_jobs(run_recording, jobs, workers=args.workers, progress=not args.quiet, desc="recordings",
-                         start_method="spawn" if args.model == "deep" else None)
-    except Exception as e:  # a recording is a by-product: never lose the results for it
-        log.warning("Rerun recordings failed: %s: %s", type(e).__name__, e)
-        return {s: None for s in scenarios}
-    return dict(zip(scenarios, paths, strict=True))
+    jobs = {n: Job(RECORDING_TASK, sc, "cf", args.model, 0, None, (os.path.join(out, "rrd", f"{n}-cf-seed0.rrd"),))
+            for n, sc in scenarios.items()}
+    done = {r.job.key: r for r in run_jobs(jobs.values(), workers=args.workers, retries=1, progress=not args.quiet,
+                                           desc="recordings")}
+    paths: dict[str, str | None] = {}
+    for n, j in jobs.items():
+        r = done[j.key]
+        if not r.ok:
+            log.warning("Rerun recording of %s failed: %s", n, r.error)
+        paths[n] = r.value if r.ok else None
+    return paths
 
 
 def _json_default(o: Any) -> Any:

@@ -2,12 +2,14 @@
 
     cfdash suite [--dir DIR] [--model linear|deep] [--seeds 0-4] [--workers N] [--json]
                  [--controllers cf,nominal,oracle] [--steps N] [--quiet]
+                 [--backend local|ray] [--ray-address ADDR] [--ray-runtime-env JSON] [--retries N]
 
 DIR defaults to the project's own suite, `scenarios/suite` at the repository root (a tuning part and a
 held-out validation part, see scenarios/suite/README.md). Every `*.json` under DIR, subfolders included,
 is a case, named by its path relative to DIR without the suffix (`tuning/actuator-loss-60`); a file named
 `expected.json` at the top of DIR is not a case but the diagnosis key (below). Every controller runs on
-every case on the same seeds (the plant noise depends only on the seed), in a local process pool.
+every case on the same seeds (the plant noise depends only on the seed), on the job runner (`jobs`:
+a local process pool or Ray); a run that still fails after its retries fails the suite (exit 1).
 
 Per case, computed from the per-seed SPEC section-4 metrics:
 
@@ -44,11 +46,11 @@ from __future__ import annotations
 import argparse
 import json
 import math
-import os
 import sys
-from concurrent.futures import ProcessPoolExecutor, as_completed
 from pathlib import Path
 from typing import Any
+
+from .jobs import Job, JobsFailed, add_backend_arguments, backend_options, report_failures, run_jobs
 
 REQUIRED = ("cf", "nominal", "oracle")
 DEFAULT_DIR = Path(__file__).resolve().parents[2] / "scenarios" / "suite"
@@ -56,6 +58,7 @@ EXPECTED_FILE = "expected.json"
 DIAG_LAG = 100  # the diagnosis is read at t_s + 100
 CLOSURE_GAP = 0.10  # closure is defined where the oracle's cost_post is >= 10 % below the nominal's
 SAFE_MARGIN = 0.05
+TASK = "cfdash.experiments.suite:suite_task"
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -63,7 +66,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                                                f"(default: the project's suite, {DEFAULT_DIR})")
     p.add_argument("--model", default="linear", choices=["linear", "deep"], help="latent model family (default linear)")
     p.add_argument("--seeds", default="0-4", help="e.g. 0-4 or 0,3,5")
-    p.add_argument("--workers", type=int, default=1, help="local processes")
+    p.add_argument("--workers", type=int, default=1, help="local processes, or CPUs of a local Ray (default 1)")
+    add_backend_arguments(p)
     p.add_argument("--controllers", default="cf,nominal,oracle",
                    help="comma-separated; must include cf, nominal and oracle (others are run and reported)")
     p.add_argument("--steps", type=int, default=None, help="override every scenario's length")
@@ -148,49 +152,25 @@ def run_job(job: tuple) -> dict:
     return {"metrics": res.metrics, "hypotheses": hyps, "at_diag": sink.at_diag}
 
 
-def _worker_init() -> None:
-    for v in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS"):
-        os.environ[v] = "1"
-    if "torch" in sys.modules:
-        sys.modules["torch"].set_num_threads(1)
-
-
-def _bar(total: int, enabled: bool) -> Any:
-    class _No:
-        def update(self, n: int) -> None: ...
-        def close(self) -> None: ...
-
-    if not enabled:
-        return _No()
-    try:
-        from tqdm import tqdm
-    except ImportError:  # pragma: no cover - tqdm is a dependency
-        return _No()
-    return tqdm(total=total, desc="suite", file=sys.stderr, leave=False)
+def suite_task(job: Job) -> dict:
+    """The suite's task on the job runner: `run_job` of the job's run."""
+    return run_job((job.scenario, job.controller, job.model, job.seed, job.steps))
 
 
 def run_all(cases: dict[str, Any], controllers: list[str], seeds: list[int], model: str, steps: int | None,
-            workers: int, progress: bool) -> dict[str, dict[str, list[dict]]]:
-    """{case: {controller: [run_job result per seed, in seed order]}}."""
-    jobs = [(name, c, i, (sc, c, model, s, steps)) for name, sc in cases.items() for c in controllers
-            for i, s in enumerate(seeds)]
-    out: dict[str, dict[str, list]] = {n: {c: [None] * len(seeds) for c in controllers} for n in cases}
-    bar = _bar(len(jobs), progress)
-    try:
-        if workers > 1:
-            with ProcessPoolExecutor(max_workers=workers, initializer=_worker_init) as ex:
-                futs = {ex.submit(run_job, j[3]): j for j in jobs}
-                for f in as_completed(futs):
-                    name, c, i, _ = futs[f]
-                    out[name][c][i] = f.result()
-                    bar.update(1)
-        else:
-            for name, c, i, job in jobs:
-                out[name][c][i] = run_job(job)
-                bar.update(1)
-    finally:
-        bar.close()
-    return out
+            workers: int, progress: bool, **backend: Any) -> dict[str, dict[str, list[dict]]]:
+    """{case: {controller: [run_job result per seed, in seed order]}}; `backend`: `jobs.run_jobs` options.
+
+    Raises `JobsFailed` when a run still fails after its retries (after every other run finished).
+    """
+    jobs = {(name, c, s): Job(TASK, sc, c, model, s, steps) for name, sc in cases.items() for c in controllers
+            for s in seeds}
+    done = {r.job.key: r for r in run_jobs(jobs.values(), workers=workers, progress=progress, desc="suite",
+                                           **backend)}
+    failed = [r for r in done.values() if not r.ok]
+    if failed:
+        raise JobsFailed(failed, len(done))
+    return {n: {c: [done[jobs[(n, c, s)].key].value for s in seeds] for c in controllers} for n in cases}
 
 
 # ----------------------------------------------------------------------------- scoring
@@ -297,14 +277,17 @@ def summarise(cases: dict[str, dict]) -> dict:
 
 
 def suite(root: str | Path | None = None, controllers: list[str] | None = None, seeds: list[int] | None = None,
-          model: str = "linear", steps: int | None = None, workers: int = 1, progress: bool = True) -> dict:
-    """Run and score the suite; returns the SPEC section-8 object (plus `parts`, `diagnosis`, `seeds`)."""
+          model: str = "linear", steps: int | None = None, workers: int = 1, progress: bool = True,
+          **backend: Any) -> dict:
+    """Run and score the suite; returns the SPEC section-8 object (plus `parts`, `diagnosis`, `seeds`).
+
+    `backend`: `jobs.run_jobs` options (backend, ray_address, runtime_env, retries)."""
     root = Path(root) if root is not None else DEFAULT_DIR
     controllers = list(controllers or REQUIRED)
     seeds = list(seeds if seeds is not None else range(5))
     cases = load_cases(root)
     expected = load_expected(root)
-    runs = run_all(cases, controllers, seeds, model, steps, workers, progress)
+    runs = run_all(cases, controllers, seeds, model, steps, workers, progress, **backend)
     scored = {name: score_case(sc, runs[name], seeds, expected.get(name), steps) for name, sc in cases.items()}
     s = summarise(scored)
     parts: dict[str, dict] = {}
@@ -406,6 +389,13 @@ def main(args: argparse.Namespace) -> int:
         raise ValueError("--workers: must be >= 1")
     if args.steps is not None and args.steps < 1:
         raise ValueError("--steps: must be >= 1")
-    res = suite(args.dir, ctrls, seeds, args.model, args.steps, args.workers, progress=not args.quiet)
+    opts = backend_options(args)
+    workers = opts.pop("workers")
+    try:
+        res = suite(args.dir, ctrls, seeds, args.model, args.steps, workers, progress=not args.quiet, **opts)
+    except JobsFailed as e:
+        report_failures(e.failed, "suite")
+        print(f"suite: error: {e}", file=sys.stderr)
+        return 1
     print(json.dumps(_finite(res)) if args.json else format_table(res))
     return 0

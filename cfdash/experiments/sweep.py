@@ -2,12 +2,19 @@
 
     cfdash sweep --scenarios abrupt,gradual --controllers cf,nominal --models linear --seeds 0-19 \\
                  --out results.parquet [--scenario-file case.json ...] [--backend local|ray] [--workers N] \\
-                 [--ray-address ADDR]
+                 [--ray-address ADDR] [--ray-runtime-env JSON] [--retries 2] [--resume] [--journal FILE]
 
 One row per (scenario, controller, model, seed), one column per SPEC section-4 metric (`max_abs_x` is
-split into `max_abs_x1` / `max_abs_x2`), plus `steps`, `wall_s` and `error` (null unless the run failed).
-Runs are independent and deterministic given the seed, so the local process pool and Ray give the same
-metrics (all but the wall-clock ones, `step_us_median`, `step_us_p99` and `wall_s`).
+split into `max_abs_x1` / `max_abs_x2`), plus `steps`, `wall_s`, `error` (null unless the run failed)
+and `attempts`. Runs are independent and deterministic given the seed, so the local process pool and
+Ray give the same metrics (all but the wall-clock ones, `step_us_median`, `step_us_p99` and `wall_s`).
+
+Runs go through `jobs.run_jobs`: each finished run is appended to the journal (`<out stem>.journal.jsonl`
+unless --journal) as it finishes, and the parquet file is compacted from it at the end; `--resume`
+skips the runs already journaled, so a sweep killed at any moment loses nothing finished and redoes
+nothing. A failed or crashed run is retried (--retries) and then kept as a row with its error; the
+sweep goes on and exits 1 at the end with the count. With `--backend ray` and no --ray-address the
+cluster at $RAY_ADDRESS is used when set (as `ray job submit` sets it), else a local Ray is started.
 """
 
 from __future__ import annotations
@@ -15,14 +22,12 @@ from __future__ import annotations
 import argparse
 import os
 import sys
-import time
-import traceback
-from collections.abc import Callable, Sequence
 from typing import Any
 
-from .workers import progress_bar, worker_init
+from .jobs import Job, JobResult, Stats, add_backend_arguments, backend_options, execute, report_failures, run_jobs
 
 RUN_KEYS = ("scenario", "controller", "model", "seed")
+TASK = "cfdash.experiments.sweep:run_row"
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -34,37 +39,56 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--seeds", default="0-9", help="e.g. 0-19 or 0,3,5")
     p.add_argument("--steps", type=int, default=None, help="override every scenario's length")
     p.add_argument("--out", required=True, help="output parquet file")
-    p.add_argument("--backend", choices=["local", "ray"], default="local",
-                   help="local process pool (default) or a Ray cluster (pip install 'cfdash[ray]')")
     p.add_argument("--workers", type=int, default=os.cpu_count() or 1,
-                   help="local processes, or Ray CPUs for a local Ray instance (default: all cores)")
-    p.add_argument("--ray-address", default=None,
-                   help="connect to this Ray cluster (e.g. ray://head:10001 or auto); default: start a local one")
+                   help="local processes, or CPUs of a local Ray instance (default: all cores; a Ray cluster "
+                        "uses its own CPUs)")
+    add_backend_arguments(p, resume=True)
     p.add_argument("--quiet", action="store_true", help="no progress bar")
 
 
 # ----------------------------------------------------------------------------- one run
 
 
-def run_one(job: tuple) -> dict:
-    """(scenario: Scenario, controller, model, seed, steps) -> one flat row (never raises)."""
-    scenario, controller, model, seed, steps = job
+def base_row(job: Job) -> dict[str, Any]:
+    sc = job.scenario
+    return {"scenario": sc.name, "controller": job.controller, "model": job.model, "seed": job.seed,
+            "steps": job.steps or sc.steps}
+
+
+def run_row(job: Job) -> dict:
+    """The sweep's task: one closed loop -> one flat row (raises when the run fails; the runner retries)."""
+    import time
+
     from ..core.registry import run_closed_loop
 
-    row: dict[str, Any] = {"scenario": scenario.name, "controller": controller, "model": model, "seed": seed,
-                           "steps": steps or scenario.steps}
     t0 = time.perf_counter()
-    try:
-        res = run_closed_loop(scenario, controller, model, seed, steps)
-        row.update(flatten_metrics(res.metrics))
-        row["error"] = None
-    except Exception as e:  # a failed run is a row with its error, not a lost sweep
-        row.update(flatten_metrics({}))
-        row["error"] = f"{type(e).__name__}: {e}"
-        if os.environ.get("CFDASH_SWEEP_TRACEBACK"):
-            traceback.print_exc()
+    res = run_closed_loop(job.scenario, job.controller, job.model, job.seed, job.steps)
+    row = base_row(job)
+    row.update(flatten_metrics(res.metrics))
+    row["error"] = None
     row["wall_s"] = time.perf_counter() - t0
     return row
+
+
+def result_row(r: JobResult) -> dict:
+    """A runner result -> its parquet row; a failed run is a row of nulls with its error."""
+    if r.ok:
+        row = dict(r.value)
+    else:
+        row = base_row(r.job)
+        row.update(flatten_metrics({}))
+        row["error"] = r.error
+        row["wall_s"] = r.wall_s
+    row["attempts"] = r.attempts
+    return row
+
+
+def run_one(job: tuple) -> dict:
+    """(scenario, controller, model, seed, steps) -> one flat row in this process (never raises)."""
+    scenario, controller, model, seed, steps = job
+    j = Job(TASK, scenario, controller, model, seed, steps)
+    ok, value, err, _, wall = execute(j)
+    return result_row(JobResult(j, ok, value, err, wall_s=wall))
 
 
 def metric_columns() -> list[str]:
@@ -88,45 +112,6 @@ def flatten_metrics(m: dict) -> dict:
     return out
 
 
-# ----------------------------------------------------------------------------- executors
-
-
-def run_jobs(fn: Callable[[Any], Any], jobs: Sequence[Any], workers: int = 1, progress: bool = True,
-             desc: str = "runs", backend: str = "local", ray_address: str | None = None,
-             start_method: str | None = None) -> list:
-    """Apply `fn` to every job; results in job order. `fn` must be a module-level function.
-
-    local: in-process when workers <= 1, else a ProcessPoolExecutor (`start_method` fork or spawn; fork
-    by default on Linux so the children inherit the parent's model caches). ray: see `ray_backend`.
-    """
-    if backend == "ray":
-        from .ray_backend import run_jobs_ray
-
-        return run_jobs_ray(fn, jobs, workers=workers, address=ray_address, progress=progress, desc=desc)
-    if backend != "local":
-        raise ValueError(f"backend must be 'local' or 'ray', got {backend!r}")
-    bar = progress_bar(len(jobs), desc, progress)
-    out: list = [None] * len(jobs)
-    try:
-        if workers <= 1 or len(jobs) <= 1:
-            for i, j in enumerate(jobs):
-                out[i] = fn(j)
-                bar.update(1)
-            return out
-        import multiprocessing as mp
-        from concurrent.futures import ProcessPoolExecutor, as_completed
-
-        ctx = mp.get_context(start_method) if start_method else None
-        with ProcessPoolExecutor(max_workers=workers, mp_context=ctx, initializer=worker_init) as ex:
-            futs = {ex.submit(fn, j): i for i, j in enumerate(jobs)}
-            for f in as_completed(futs):
-                out[futs[f]] = f.result()
-                bar.update(1)
-        return out
-    finally:
-        bar.close()
-
-
 # ----------------------------------------------------------------------------- command
 
 
@@ -134,7 +119,8 @@ def _split(text: str) -> list[str]:
     return [s.strip() for s in text.split(",") if s.strip()]
 
 
-def build_jobs(args: argparse.Namespace) -> list[tuple]:
+def build_jobs(args: argparse.Namespace) -> list[Job]:
+    """The sweep's jobs (scenario-major, then model, controller, seed), each seed once."""
     from ..core.registry import controller_names, get_scenario, model_names
     from ..core.scenario import load_scenario_file
     from .compare import parse_seeds
@@ -163,19 +149,18 @@ def build_jobs(args: argparse.Namespace) -> list[tuple]:
         raise ValueError(str(e) if str(e).startswith("--seeds") else f"--seeds: {e}") from None
     if args.steps is not None and args.steps < 1:
         raise ValueError("--steps: must be >= 1")
-    if args.workers < 1:
-        raise ValueError(f"--workers: must be >= 1, got {args.workers}")
-    return [(sc, c, m, s, args.steps) for sc in scenarios for m in models for c in ctrls for s in seeds]
+    seeds = list(dict.fromkeys(seeds))
+    return [Job(TASK, sc, c, m, s, args.steps) for sc in scenarios for m in models for c in ctrls for s in seeds]
 
 
 def write_parquet(rows: list[dict], path: str) -> None:
     import pyarrow as pa
     import pyarrow.parquet as pq
 
-    cols = list(RUN_KEYS) + ["steps"] + metric_columns() + ["wall_s", "error"]
+    cols = list(RUN_KEYS) + ["steps"] + metric_columns() + ["wall_s", "error", "attempts"]
     types = {"scenario": pa.string(), "controller": pa.string(), "model": pa.string(), "seed": pa.int64(),
              "steps": pa.int64(), "violations": pa.int64(), "recovery_steps": pa.int64(),
-             "qp_failures": pa.int64(), "error": pa.string()}
+             "qp_failures": pa.int64(), "error": pa.string(), "attempts": pa.int64()}
     schema = pa.schema([(c, types.get(c, pa.float64())) for c in cols])
     table = pa.table({c: [r.get(c) for r in rows] for c in cols}, schema=schema)
     d = os.path.dirname(os.path.abspath(path))
@@ -185,39 +170,36 @@ def write_parquet(rows: list[dict], path: str) -> None:
     os.replace(tmp, path)
 
 
-def warm_models(scenarios: Sequence[Any], models: Sequence[str]) -> None:
-    """Build each (base plant, family) model once in this process, so a first-use training (deep model on
-    a new plant) happens once with its own progress, not in every worker at once."""
-    from ..core.registry import get_model_family
-
-    seen = set()
-    for sc in scenarios:
-        for m in models:
-            key = (sc.plant_key(), sc.u_max, m)
-            if key not in seen:
-                seen.add(key)
-                get_model_family(m).build(sc)
+def journal_path(out: str) -> str:
+    """results.parquet -> results.journal.jsonl (beside it)."""
+    return os.path.splitext(out)[0] + ".journal.jsonl"
 
 
 def main(args: argparse.Namespace) -> int:
+    opts = backend_options(args)
     jobs = build_jobs(args)
-    scen = list({id(j[0]): j[0] for j in jobs}.values())
-    models = list(dict.fromkeys(j[2] for j in jobs))
-    if args.backend == "local":
-        warm_models(scen, models)
-    t0 = time.perf_counter()
-    rows = run_jobs(run_one, jobs, workers=args.workers, progress=not args.quiet, desc="sweep",
-                    backend=args.backend, ray_address=args.ray_address,
-                    start_method="spawn" if "deep" in models else None)
-    wall = time.perf_counter() - t0
-    write_parquet(rows, args.out)
-    failed = [r for r in rows if r["error"]]
-    print(f"sweep: {len(rows)} runs in {wall:.1f} s ({len(rows) / wall:.2f} runs/s, backend {args.backend}, "
-          f"workers {args.workers}) -> {args.out}", file=sys.stderr)
-    for r in failed[:5]:
-        print(f"sweep: failed {r['scenario']}/{r['controller']}/{r['model']}/seed {r['seed']}: {r['error']}",
+    journal = args.journal or journal_path(args.out)
+    if not args.resume and os.path.isfile(journal) and os.path.getsize(journal) > 0:
+        print(f"sweep: starting over; {journal} (an earlier sweep's runs) is replaced; --resume would continue it",
               file=sys.stderr)
+    stats = Stats()
+    rows: dict[str, dict] = {}
+    results: list[JobResult] = []
+    try:
+        for r in run_jobs(jobs, **opts, journal=journal, resume=args.resume, progress=not args.quiet,
+                          desc="sweep", stats=stats):
+            rows[r.job.key] = result_row(r)
+            results.append(r)
+    except KeyboardInterrupt:
+        print(f"sweep: interrupted after {len(rows)} of {stats.total} runs; they are in {journal}: rerun with "
+              "--resume to finish", file=sys.stderr)
+        return 130
+    ordered = list(dict.fromkeys(j.key for j in jobs))
+    write_parquet([rows[k] for k in ordered], args.out)
+    print(stats.summary("sweep") + f" -> {args.out}", file=sys.stderr)
+    failed = report_failures(results, "sweep")
     if failed:
-        print(f"sweep: {len(failed)} of {len(rows)} runs failed (rows kept with their error)", file=sys.stderr)
+        print(f"sweep: {failed} of {len(ordered)} runs failed (rows kept with their error); --resume retries "
+              "only them", file=sys.stderr)
         return 1
     return 0

@@ -1,4 +1,4 @@
-"""What every job runner shares: the progress bar and the worker-process set-up (local pool and Ray)."""
+"""What the job runner (`jobs`) shares between its backends: the progress bar and the worker-process set-up."""
 
 from __future__ import annotations
 
@@ -20,7 +20,7 @@ def progress_bar(total: int, desc: str, enabled: bool) -> Any:
         return NoBar()
     from tqdm import tqdm
 
-    return tqdm(total=total, desc=desc, file=sys.stderr, leave=False)
+    return tqdm(total=total, desc=desc, file=sys.stderr, leave=False, unit="run", dynamic_ncols=True)
 
 
 def worker_init() -> None:

@@ -11,10 +11,17 @@ import pytest
 
 from cfdash.core.registry import run_closed_loop
 from cfdash.core.scenario import A1, B0, C0, load_scenario_file
-from cfdash.experiments.sweep import metric_columns, run_jobs, run_one
+from cfdash.experiments.jobs import Job, run_jobs
+from cfdash.experiments.sweep import TASK, metric_columns, result_row, run_one
 
 STEPS = 150
 TIMING_KEYS = ("step_us_median", "step_us_p99", "wall_s")  # wall-clock columns: differ between runs
+
+
+def _rows(jobs: list, **kw) -> list[dict]:
+    """The runner's rows in job order."""
+    done = {r.job.key: result_row(r) for r in run_jobs(jobs, progress=False, **kw)}
+    return [done[j.key] for j in jobs]
 CASE = {"name": "file-case", "steps": 900, "plant": {"A": A1, "B": B0, "C": C0},
         "reference": {"kind": "square", "amplitude": 0.8, "period": 100},
         "shifts": [{"at": 50, "target": "B", "add": [[0.0], [-0.04]], "profile": "step"}]}
@@ -82,8 +89,8 @@ def test_rows_equal_direct_runs(local, case_file):
 def test_in_process_and_pool_agree(local):
     from cfdash.core.registry import get_scenario
 
-    jobs = [(get_scenario("abrupt"), c, "linear", s, STEPS) for c in ("cf", "nominal") for s in (0, 1)]
-    serial = run_jobs(run_one, jobs, workers=1, progress=False)
+    jobs = [Job(TASK, get_scenario("abrupt"), c, "linear", s, STEPS) for c in ("cf", "nominal") for s in (0, 1)]
+    serial = _rows(jobs, workers=1)
     pooled = [r for r in local.to_pylist() if r["scenario"] == "abrupt"]
     _same_metrics(serial, pooled)
 
@@ -97,8 +104,8 @@ def test_ray_backend_gives_identical_metrics(local, tmp_path, case_file):
     ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
     try:
         sc = [get_scenario("abrupt"), load_scenario_file(str(case_file))]
-        jobs = [(s, c, "linear", seed, STEPS) for s in sc for c in ("cf", "nominal") for seed in (0, 1)]
-        rows = run_jobs(run_one, jobs, workers=2, progress=False, backend="ray")
+        jobs = [Job(TASK, s, c, "linear", seed, STEPS) for s in sc for c in ("cf", "nominal") for seed in (0, 1)]
+        rows = _rows(jobs, workers=2, backend="ray")
         assert ray.is_initialized()  # a Ray the caller started is left running
         # the command line joins that instance by address (what --ray-address does on a cluster)
         joined = tmp_path / "joined.parquet"
