@@ -1,7 +1,8 @@
 """The FastAPI app: `create_app(settings)`; the run manager lives at `app.state.manager`.
 
 Lifespan: create the manager; start the demo run (unless `settings.demo` is false); start the
-Viser panel if `server.panel` exists (a failure is logged, the service goes on); optionally start
+Viser panel on 127.0.0.1 whatever the API's host (it has no authentication of its own) if
+`server.panel` exists (a failure is logged, the service goes on); optionally start
 the Rerun web viewer bound to 127.0.0.1. On shutdown (SIGTERM included: uvicorn turns it into a
 lifespan shutdown) every run is stopped and its files closed with their footers.
 
@@ -39,6 +40,8 @@ from .settings import Settings
 from .worker import Cycle
 
 log = logging.getLogger("cfdash.server")
+
+PANEL_HOST = "127.0.0.1"   # the Viser panel never listens elsewhere (see lifespan)
 
 FALLBACK_PAGE = """<!doctype html><html><head><meta charset="utf-8"><title>cfdash</title></head>
 <body><h1>cfdash service</h1><p>The control page (static/index.html) is not installed.</p>
@@ -188,7 +191,9 @@ def create_app(settings: Settings | None = None) -> FastAPI:
                     log.info("no panel (%s)", e)
                 else:
                     try:
-                        panel = panel_mod.start_panel(manager, settings.host, settings.panel_port, settings.base_url)
+                        # loopback whatever --host is: viser has no authentication and its websocket
+                        # takes every command (reach it remotely through an SSH tunnel)
+                        panel = panel_mod.start_panel(manager, PANEL_HOST, settings.panel_port, settings.base_url)
                         port = getattr(panel, "port", None)
                         get_port = getattr(getattr(panel, "server", None), "get_port", None)
                         app.state.panel_port = port if isinstance(port, int) else (

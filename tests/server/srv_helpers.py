@@ -53,11 +53,11 @@ def tmpfs_wrap(mount_point: Path, size: str) -> list[str] | None:
 
 
 def start_server(data_dir: Path, *extra: str, env: dict | None = None, wrap: list[str] | None = None,
-                 panel: bool = False, log: Path | None = None) -> LiveServer:
+                 panel: bool = False, log: Path | None = None, host: str = "127.0.0.1") -> LiveServer:
     port = free_port()
     log = log or data_dir.parent / f"serve-{port}.log"
-    cmd = [*(wrap or []), sys.executable, "-m", "cfdash.cli", "serve", "--host", "127.0.0.1", "--port", str(port),
-           *(() if panel else ("--no-panel",)), "--data-dir", str(data_dir), *extra]
+    cmd = [*(wrap or []), sys.executable, "-m", "cfdash.cli", "serve", "--host", host, "--port", str(port),
+           *(("--panel-port", str(free_port())) if panel else ("--no-panel",)), "--data-dir", str(data_dir), *extra]
     proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=open(log, "w"),
                             env={**os.environ, **(env or {})}, start_new_session=True)
     base = f"http://127.0.0.1:{port}"
@@ -83,3 +83,22 @@ def stop_server(s: LiveServer, sig: int = signal.SIGTERM) -> int:
             os.killpg(s.proc.pid, signal.SIGKILL)
             s.proc.wait(5)
     return s.proc.returncode
+
+
+def listening(port: int) -> list[str]:
+    """The local addresses (IPv4 and IPv6, as in /proc/net/tcp*) listening on `port`."""
+    out = []
+    for name, width in (("/proc/net/tcp", 8), ("/proc/net/tcp6", 32)):
+        try:
+            rows = Path(name).read_text().splitlines()[1:]
+        except OSError:
+            continue
+        for row in rows:
+            f = row.split()
+            addr, p = f[1].split(":")
+            if f[3] == "0A" and int(p, 16) == port:   # 0A: LISTEN
+                out.append(addr)
+    return out
+
+
+LOOPBACK4 = "0100007F"   # 127.0.0.1 as /proc/net/tcp writes it

@@ -75,3 +75,21 @@ def test_removed_data_dir_fails_the_run_and_answers_503(tmp_path):
         _no_500(srv)
     finally:
         _stops_cleanly(srv)
+
+
+def test_panel_listens_on_loopback_whatever_the_host(tmp_path):
+    """Item 5: with --host 0.0.0.0 and a token, the API listens on every interface but the Viser
+    panel (whose websocket takes commands without any token) only on 127.0.0.1."""
+    from srv_helpers import LOOPBACK4, listening
+
+    srv = start_server(tmp_path / "data", "--no-demo", host="0.0.0.0", panel=True,
+                       env={"CFDASH_TOKEN": "s3cret-test-token"})
+    try:
+        c = srv.client(headers={"Authorization": "Bearer s3cret-test-token"})
+        h = c.get("/health").json()
+        assert h["panel_port"], h
+        port = int(srv.base.rsplit(":", 1)[1])
+        assert listening(port) == ["00000000"]                      # the API: every interface
+        assert listening(h["panel_port"]) == [LOOPBACK4], listening(h["panel_port"])
+    finally:
+        _stops_cleanly(srv)
