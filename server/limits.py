@@ -8,6 +8,9 @@ MAX_STEPS = 100_000_000          # `steps`
 MAX_RATE_HZ = 10_000.0           # `rate_hz` (> 0)
 MAX_SEED = 2**32 - 1             # `seed` (>= 0)
 MAX_STEP_INDEX = 2**62           # a step number: a shift's `at`, the `since` of a page or a stream
+MAX_SCENARIO_SHIFTS = 500        # shifts in a `scenario_spec` (the core builds their schedule up front,
+                                 # in time growing with the square of their number: 0.2 s here)
+MAX_LIVE_SHIFTS = 1000           # shifts injected into one run (POST /runs/{id}/shifts, the panel)
 
 # --- lengths of names and short strings in requests
 MAX_SCENARIO_NAME = 200

@@ -96,6 +96,10 @@ class RunCreate(Body):
             raise ValueError("scenario: give either 'scenario' (a name) or 'scenario_spec' (an object), not both")
         if self.scenario_spec is None:
             return registry.get_scenario(self.scenario if self.scenario is not None else "abrupt")
+        shifts = self.scenario_spec.get("shifts")
+        if isinstance(shifts, list) and len(shifts) > limits.MAX_SCENARIO_SHIFTS:
+            raise ScenarioError("scenario_spec.shifts",
+                                f"at most {limits.MAX_SCENARIO_SHIFTS} shifts, got {len(shifts)}")
         try:
             return parse_scenario(self.scenario_spec)
         except ScenarioError as e:

@@ -20,7 +20,8 @@ from typing import Any
 from cfdash.core.scenario import Shift
 
 from .commands import Command, InjectShift, Pause, Resume, Stop
-from .errors import ConflictError, StorageError, describe
+from . import limits
+from .errors import ConflictError, RunLimitError, StorageError, describe
 from .limits import MAX_LAG_S
 from .run import ACTIVE, Run
 
@@ -78,6 +79,7 @@ class Worker(threading.Thread):
         self._next = 0.0
         self._cycle_i = 0
         self._cycle_next: int | None = None
+        self.live_shifts = 0                # injected by commands (the demo's cycle is not counted)
 
     def request_stop(self) -> None:
         """Stop at the next step boundary (shutdown), waking a waiting worker."""
@@ -122,6 +124,10 @@ class Worker(threading.Thread):
             case InjectShift(shift=shift):
                 if state not in ACTIVE:
                     raise ConflictError(f"run is {state}; shifts go to a running or paused run")
+                if self.live_shifts >= limits.MAX_LIVE_SHIFTS:
+                    raise RunLimitError(f"limit reached: {self.live_shifts} shifts injected into this run "
+                                        f"(at most {limits.MAX_LIVE_SHIFTS}); start a new run")
+                self.live_shifts += 1
                 at = None
                 for r in self.runs:
                     with r.lock:

@@ -180,3 +180,35 @@ def test_a_hanging_recording_close_holds_neither_the_run_nor_the_service(tmp_pat
     s.join(15)
     assert not s.is_alive()
     real.disconnect()
+
+
+def _spec_with_shifts(n: int, steps: int = 1000) -> dict:
+    return {"steps": steps, "plant": PLANT,
+            "shifts": [{"at": i, "target": "A", "add": [[0, 1e-5], [0, 0]], "profile": "exp", "tau": 5}
+                       for i in range(n)]}
+
+
+def test_number_of_shifts_is_limited_at_creation_and_live(client, monkeypatch):
+    """Item 6: a scenario with more than limits.MAX_SCENARIO_SHIFTS shifts is refused at once (422
+    naming the field); one at the limit starts and stops promptly; live shifts stop at
+    limits.MAX_LIVE_SHIFTS per run (429). Before: 10 000 shifts took minutes to build, stop was 409."""
+    import time
+
+    from server import limits
+
+    n = limits.MAX_SCENARIO_SHIFTS
+    r = client.post("/runs", json={"scenario_spec": _spec_with_shifts(n + 1), "controller": "nominal"})
+    assert r.status_code == 422 and r.json()["field"] == "scenario_spec.shifts", r.text
+    t0 = time.monotonic()
+    r = client.post("/runs", json={"scenario_spec": _spec_with_shifts(n, steps=10**6), "controller": "nominal",
+                                   "rate_hz": 200})
+    assert r.status_code == 201, r.text
+    rid = r.json()["id"]
+    assert client.post(f"/runs/{rid}/stop").status_code == 200
+    assert time.monotonic() - t0 < 30
+    monkeypatch.setattr(limits, "MAX_LIVE_SHIFTS", 5)
+    rid = client.post("/runs", json={"scenario": "abrupt", "steps": None, "rate_hz": 200}).json()["id"]
+    codes = [client.post(f"/runs/{rid}/shifts", json={"target": "A", "add": [[0, 1e-5], [0, 0]]}).status_code
+             for _ in range(7)]
+    assert codes == [202] * 5 + [429] * 2, codes
+    assert "shifts" in client.post(f"/runs/{rid}/shifts", json={"target": "A", "add": [[0, 0], [0, 0]]}).json()["detail"]
