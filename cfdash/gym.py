@@ -129,5 +129,5 @@ class CFDashPolicy:
 
 
 ENV_ID = "cfdash/CFDash-v0"
-if ENV_ID not in gymnasium.registry:   # gymnasium.make("cfdash/CFDash-v0", scenario="abrupt")
+if ENV_ID not in gymnasium.registry:   # gymnasium.make("cfdash.gym:cfdash/CFDash-v0", scenario="abrupt")
     gymnasium.register(id=ENV_ID, entry_point="cfdash.gym:CFDashEnv")
