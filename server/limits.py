@@ -4,8 +4,9 @@ the settings read them from here."""
 from __future__ import annotations
 
 # --- a run (POST /runs)
-MAX_STEPS = 100_000_000          # `steps`
-MAX_RATE_HZ = 10_000.0           # `rate_hz` (> 0)
+MAX_STEPS = 100_000_000          # `steps`, and a scenario_spec's `steps`
+MIN_RATE_HZ = 0.001              # `rate_hz`: at slowest a step every 1000 s
+MAX_RATE_HZ = 10_000.0           # `rate_hz`
 MAX_SEED = 2**32 - 1             # `seed` (>= 0)
 MAX_STEP_INDEX = 2**62           # a step number: a shift's `at`, the `since` of a page or a stream
 MAX_SCENARIO_SHIFTS = 500        # shifts in a `scenario_spec` (the core builds their schedule up front,

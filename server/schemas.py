@@ -77,7 +77,7 @@ class RunCreate(Body):
     model: str = Field("linear", description="model family: linear | deep", max_length=limits.MAX_MODEL_NAME)
     seed: int = Field(0, ge=0, le=limits.MAX_SEED)
     steps: int | None = Field(None, ge=1, le=limits.MAX_STEPS)
-    rate_hz: float | None = Field(None, gt=0, le=limits.MAX_RATE_HZ, allow_inf_nan=False)
+    rate_hz: float | None = Field(None, ge=limits.MIN_RATE_HZ, le=limits.MAX_RATE_HZ, allow_inf_nan=False)
 
     def to_run_spec(self) -> RunSpec:
         """The core's run spec; ValueError / ScenarioError naming the field for what pydantic cannot check."""
@@ -101,9 +101,15 @@ class RunCreate(Body):
             raise ScenarioError("scenario_spec.shifts",
                                 f"at most {limits.MAX_SCENARIO_SHIFTS} shifts, got {len(shifts)}")
         try:
-            return parse_scenario(self.scenario_spec)
+            sc = parse_scenario(self.scenario_spec)
         except ScenarioError as e:
             raise ScenarioError(f"scenario_spec.{e.field}" if e.field else "scenario_spec", e.message) from None
+        if sc.steps > limits.MAX_STEPS:
+            raise ScenarioError("scenario_spec.steps", f"must be <= {limits.MAX_STEPS}, got {sc.steps:.3g}")
+        for i, sh in enumerate(sc.shifts):
+            if sh.at > limits.MAX_STEP_INDEX:
+                raise ScenarioError(f"scenario_spec.shifts[{i}].at", f"must be <= {limits.MAX_STEP_INDEX}")
+        return sc
 
 
 def run_spec(body: RunCreate | Mapping[str, Any]) -> RunSpec:

@@ -150,9 +150,9 @@ class Worker(threading.Thread):
             if rem <= 0:
                 return
             try:
-                p = self.q.get(timeout=rem)
+                p = self.q.get(timeout=min(rem, 1.0))   # bounded: a slow pace never overflows a timeout
             except queue.Empty:
-                return
+                continue
             self.apply(p)
             if self.paused:
                 return

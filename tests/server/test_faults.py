@@ -212,3 +212,24 @@ def test_number_of_shifts_is_limited_at_creation_and_live(client, monkeypatch):
              for _ in range(7)]
     assert codes == [202] * 5 + [429] * 2, codes
     assert "shifts" in client.post(f"/runs/{rid}/shifts", json={"target": "A", "add": [[0, 0], [0, 0]]}).json()["detail"]
+
+
+def test_steps_and_rate_are_bounded_everywhere_and_published(client):
+    """Item 7: scenario_spec.steps is capped like the top-level steps; rate_hz has a floor (1e-300
+    was accepted and the run then failed with an OverflowError); both limits are in the schema."""
+    from server import limits
+
+    for steps in (1e300, limits.MAX_STEPS + 1):
+        r = client.post("/runs", json={"scenario_spec": {"steps": steps, "plant": PLANT}})
+        assert r.status_code == 422 and r.json()["field"] == "scenario_spec.steps", r.text
+    r = client.post("/runs", json={"scenario": "nominal", "rate_hz": 1e-300})
+    assert r.status_code == 422 and r.json()["field"] == "rate_hz", r.text
+    props = client.get("/openapi.json").json()["components"]["schemas"]["RunCreate"]["properties"]
+    rate = [s for s in props["rate_hz"]["anyOf"] if s.get("type") == "number"][0]
+    assert rate["minimum"] == limits.MIN_RATE_HZ and rate["maximum"] == limits.MAX_RATE_HZ
+    r = client.post("/runs", json={"scenario": "nominal", "steps": None, "rate_hz": limits.MIN_RATE_HZ})
+    assert r.status_code == 201, r.text
+    rid = r.json()["id"]
+    wait_for(lambda: client.get(f"/runs/{rid}").json()["t"] >= 1)
+    assert client.post(f"/runs/{rid}/stop").json()["state"] == "stopped"
+    assert client.get(f"/runs/{rid}").json()["error"] is None
