@@ -15,7 +15,7 @@
   killed at any moment loses nothing finished; with `resume=True` the runs already there (and not
   failed) come back first, marked `resumed`, and are not run again. A partial last line is dropped.
 - local: in this process when `workers` <= 1, else `workers` processes (fork; spawn when a deep model
-  is involved), each running one run at a time, so a dead worker is charged to exactly its run and
+  is involved), each running one run at a time (a dying run cannot take the driver with it), so a dead worker is charged to exactly its run and
   replaced. ray: one task of one CPU per run on a Ray cluster (see `ray_connect`): `ray_address`, else
   `RAY_ADDRESS` (as Ray's own tools read it), else a local instance of `workers` CPUs, started and
   stopped here. `runtime_env` (e.g. {"working_dir": ".", "pip": ["cfdash"]}) lets a cluster without
@@ -484,8 +484,8 @@ def _run(jobs: list[Job], backend: str, workers: int, ray_address: str | None, r
         if backend == "ray":
             from .ray_backend import ray_attempts
 
-            attempts = ray_attempts(queue, workers, ray_address, runtime_env, table)
-        elif workers <= 1 or len(todo) <= 1:
+            attempts = ray_attempts(queue, workers, ray_address, runtime_env, table, st)
+        elif workers <= 1:
             attempts = _serial(queue)
         else:
             if start_method is None and any(j.model == "deep" for j in todo):

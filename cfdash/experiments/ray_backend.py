@@ -80,9 +80,10 @@ def _error_text(e: BaseException) -> str:
 
 
 def ray_attempts(queue: deque, workers: int, address: str | None, runtime_env: dict | None,
-                 table: dict | None) -> Iterator[tuple]:
+                 table: dict | None, stats: Any = None) -> Iterator[tuple]:
     """Run the (job, attempt) pairs of `queue` (which the runner refills with retries) as Ray tasks; yield
-    (job, attempt, ok, value, error, traceback, wall_s, started) as each finishes."""
+    (job, attempt, ok, value, error, traceback, wall_s, started) as each finishes. `stats.workers` is set
+    to the cluster's CPUs."""
     started = ray_connect(address, workers, runtime_env)
     import ray
 
@@ -91,6 +92,8 @@ def ray_attempts(queue: deque, workers: int, address: str | None, runtime_env: d
         shared = [ray.put(table)] if table else None  # in a list: not resolved per task, once per worker
         cpus = int(ray.cluster_resources().get("CPU", workers) or workers)
         window = max(8, 2 * cpus)
+        if stats is not None:
+            stats.workers = cpus
         inflight: dict[Any, tuple[Any, int, float]] = {}
         while queue or inflight:
             while queue and len(inflight) < window:
