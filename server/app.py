@@ -33,6 +33,7 @@ from cfdash.core.records import RunSpec
 from cfdash.core.scenario import A1, A2, ScenarioError, parse_shift
 
 from .errors import ConflictError, RunLimitError, StorageError, UnknownRun, storage_error
+from .guard import Guard
 from .manager import RunManager
 from .routes import controllers, health, runs, scenarios, tables
 from .schemas import field_path
@@ -220,6 +221,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
                   description="Live CF-DeepSSSM runs: start, shift, watch, record (SPEC section 6).")
     app.state.settings = settings
     install_error_handlers(app)
+    app.add_middleware(Guard, settings=settings)
     for r in (health.router, scenarios.router, controllers.router, runs.router, tables.router):
         app.include_router(r)
 

@@ -58,8 +58,8 @@ def archived_run(meta: dict[str, Any], data_dir: str) -> Run:
     if not os.path.exists(files.telemetry):
         raise ValueError(f"{rid}: no telemetry file")
     store = TelemetryStore.reopen(files.telemetry)
-    r = Run(rid, None, {k: meta.get(k) for k in PUBLIC_SPEC_KEYS}, meta.get("scenario_spec") or {}, files,
-            store=store)
+    r = Run(rid, None, {k: meta.get(k) for k in PUBLIC_SPEC_KEYS}, {}, files, store=store)   # the
+    # scenario stays in the file: an archived run never runs again
     r.state = meta.get("state", "stopped")
     r.error = meta.get("error")
     if r.state not in FINAL:   # the process ended without closing the run (killed)

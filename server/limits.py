@@ -13,8 +13,13 @@ MAX_SCENARIO_SHIFTS = 500        # shifts in a `scenario_spec` (the core builds 
                                  # in time growing with the square of their number: 0.2 s here)
 MAX_LIVE_SHIFTS = 1000           # shifts injected into one run (POST /runs/{id}/shifts, the panel)
 
+# --- the size of a request
+MAX_BODY_BYTES = 256 * 1024      # a request body (413 beyond): a scenario_spec of MAX_SCENARIO_SHIFTS
+                                 # shifts written out in full is ~100 KB
+
 # --- lengths of names and short strings in requests
-MAX_SCENARIO_NAME = 200
+MAX_SCENARIO_NAME = 200          # `scenario`, and a scenario_spec's `name`
+MAX_DESCRIPTION = 2000           # a scenario_spec's `description`
 MAX_CONTROLLER_NAME = 200
 MAX_MODEL_NAME = 50
 MAX_LOCKSTEP_NAME = 100          # the `lockstep_with` query parameter

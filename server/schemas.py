@@ -96,6 +96,10 @@ class RunCreate(Body):
             raise ValueError("scenario: give either 'scenario' (a name) or 'scenario_spec' (an object), not both")
         if self.scenario_spec is None:
             return registry.get_scenario(self.scenario if self.scenario is not None else "abrupt")
+        for key, most in (("name", limits.MAX_SCENARIO_NAME), ("description", limits.MAX_DESCRIPTION)):
+            v = self.scenario_spec.get(key)
+            if isinstance(v, str) and len(v) > most:
+                raise ScenarioError(f"scenario_spec.{key}", f"at most {most} characters, got {len(v)}")
         shifts = self.scenario_spec.get("shifts")
         if isinstance(shifts, list) and len(shifts) > limits.MAX_SCENARIO_SHIFTS:
             raise ScenarioError("scenario_spec.shifts",

@@ -227,7 +227,11 @@ class Worker(threading.Thread):
                 log.exception("run %s: closing failed", r.id)
                 r.state = final
             with r.lock:
-                r.loop = None   # a finished run keeps its summary and files, not its controller
+                # a finished run keeps its summary and files, not its controller nor its scenario
+                # (the summary file has it): the history of runs stays small however big they were
+                r.loop = None
+                r.spec = None
+                r.scenario_spec = {}
         # anyone still waiting for an answer gets a refusal
         while True:
             try:

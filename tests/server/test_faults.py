@@ -233,3 +233,20 @@ def test_steps_and_rate_are_bounded_everywhere_and_published(client):
     wait_for(lambda: client.get(f"/runs/{rid}").json()["t"] >= 1)
     assert client.post(f"/runs/{rid}/stop").json()["state"] == "stopped"
     assert client.get(f"/runs/{rid}").json()["error"] is None
+
+
+def test_a_finished_run_keeps_no_copy_of_its_scenario_in_memory(tmp_path):
+    """Item 8: what a run was given is not kept per run once it has ended (the history holds up to
+    limits.MAX_HISTORY runs); its summary file keeps the scenario."""
+    from server.manager import RunManager
+
+    m = RunManager(str(tmp_path), record=False)
+    try:
+        spec = _spec_with_shifts(400, steps=30)
+        rid = m.create({"scenario_spec": spec, "controller": "nominal"})[0]
+        wait_for(lambda: m.get(rid)["state"] == "finished")
+        run = m._get(rid)
+        assert run.spec is None and run.scenario_spec == {}
+        assert len(json.loads((tmp_path / f"{rid}.json").read_text())["scenario_spec"]["shifts"]) == 400
+    finally:
+        m.shutdown()

@@ -93,3 +93,39 @@ def test_panel_listens_on_loopback_whatever_the_host(tmp_path):
         assert listening(h["panel_port"]) == [LOOPBACK4], listening(h["panel_port"])
     finally:
         _stops_cleanly(srv)
+
+
+def test_request_bodies_are_bounded_and_the_token_comes_first(tmp_path):
+    """Item 8 (and the order of checks of item 13): bodies over limits.MAX_BODY_BYTES are refused
+    with 413 before they are read whole (declared or chunked); names are capped; with a token set
+    an unauthenticated request is a 401 whatever its body (never parsed)."""
+    import httpx
+
+    from server import limits
+
+    srv = start_server(tmp_path / "data", "--no-demo", env={"CFDASH_TOKEN": "s3cret-test-token"})
+    try:
+        auth = {"Authorization": "Bearer s3cret-test-token"}
+        c = srv.client(headers=auth)
+        big = {"scenario_spec": {"name": "x" * (8 << 20), "plant": {"A": [[1, 0], [0, 1]], "B": [[0], [1]],
+                                                                 "C": [[1, 0], [0, 1]]}}}
+        r = c.post("/runs", json=big)
+        assert r.status_code == 413 and r.json()["field"] == "body", r.text[:300]
+        assert str(limits.MAX_BODY_BYTES) in r.json()["detail"]
+
+        def chunks():
+            for _ in range(64):
+                yield b" " * (1 << 15)
+        r = c.post("/runs", content=chunks(), headers={"content-type": "application/json"})
+        assert r.status_code == 413, r.text[:300]
+        r = c.post("/runs", json={"scenario_spec": {"name": "n" * (limits.MAX_SCENARIO_NAME + 1), "steps": 10,
+                                                    "plant": {"A": [[1, 0], [0, 1]], "B": [[0], [1]],
+                                                              "C": [[1, 0], [0, 1]]}}})
+        assert r.status_code == 422 and r.json()["field"] == "scenario_spec.name", r.text
+        anon = httpx.Client(base_url=srv.base, timeout=30)
+        assert anon.post("/runs", json=big).status_code == 401
+        assert anon.post("/runs", content=b'{"scenario":', headers={"content-type": "application/json"}).status_code == 401
+        assert c.get("/runs").json() == []
+        _no_500(srv)
+    finally:
+        _stops_cleanly(srv)
