@@ -5,32 +5,40 @@ opens (a later shift is diagnosed against the model already adapted to an earlie
 (y[t], u[t], y[t+1]) that follow are explained by y[t+1] ~= F y[t] + G u[t], and the model at the event
 predicts F0 = C0 A0 C0^-1, G0 = C0 B0. The hypotheses and their output-space families:
 
-    name   blocks   family                                       k (free numbers)
+    name   adapts   family                                       k (free numbers)
     none   -        F = F0,            G = G0                     0
-    B      B        F = F0,            G free                     2   (actuator gain or routing)
+    gain   -        F = F0,            G = g G0 (g scalar)        1   (loop gain: sensor OR actuator)
+    B      B        F = F0,            G free                     2   (actuator gain and routing)
     A      A        F free,            G = G0                     4   (dynamics)
     C      C        F = C A0 C^-1,     G = C B0,  C free          4   (sensor)
-    A+B    A, B     F free,            G free                     6   (dynamics and actuator)
+    A+B    A, B     F free,            G free                     6   (optional: dynamics and actuator)
 
 Equivalences (exact for a linear model, whatever the data): a sensor change commuting with A0
-(C = a I + b A0, e.g. a uniform gain C = k I) leaves F = F0 and moves G anywhere in R^2, so B is nested
-in C; "B+C" spans the same family as C (F on the similarity orbit of F0, any G) and "A+C" the same as
-A+B (any F and G). So B+C and A+C are not scored separately: they are reported as C and A+B. Where
-nested families fit equally well, the smaller one wins by its smaller penalty (parsimony): an actuator
-gain change and a uniform sensor gain change are told apart by nothing in y and u; the bank calls both
-"B", which keeps the state estimate x = C0^-1 y.
+(C = a I + b A0) leaves F = F0 and moves G anywhere in R^2, so B is nested in C, and a uniform sensor
+gain C = g I is the same output-space model as an actuator gain B = g B0 ("gain"); "B+C" spans the same
+family as C (F on the similarity orbit of F0, any G), "A+C" the same as A+B; and an A change that keeps
+the eigenvalues (a similarity transform of A0) is also a C change. B+C and A+C are therefore not scored
+separately. The paper's obs-drift change C0 + dC nearly commutes with A1 (F moves by 0.008, G by 0.028),
+so it is nearly an actuator change in output space, and so is a sensor rotation.
+
+How the ambiguities are resolved, by what a wrong choice costs (measured on the tuning suite):
+- "gain" wins where G only scales (parsimony: 1 number). Its two explanations ask for opposite
+  corrections (an actuator gain: keep x = C^-1 y and re-learn B; a sensor gain: rescale the estimate),
+  so the controller keeps its model and reports the diagnosis: adapting B under a sensor gain made the
+  loop track y more precisely and x worse (harm 1.11 on sensor-gain-075), adapting C under an actuator
+  gain rescales the estimate (harm 2 to 3); keeping the model gives the nominal's behaviour in both.
+- C starts `c_prior` = 8 nats behind (posterior odds of e^8 needed): a wrong C rescales the state
+  estimate, a wrong A or B where the sensor changed behaves like the nominal model. With 0 nats the
+  bank took an eigenvalue-keeping dynamics change for a sensor change (x1 RMSE 0.25, A: 0.17).
+- Between nested families that fit equally, the smaller wins by its smaller penalty (parsimony).
 
 Scores: each hypothesis is fitted by least squares (C by Gauss-Newton) and scored by its Gaussian
 log-likelihood with the fitted residual covariance minus k/2 log n (BIC: the Laplace approximation of
-the log marginal likelihood), plus a log prior. `posterior()` normalises exp(score): the number that
-goes into every step record. The prior is where the cost of a wrong choice enters: a wrong "C"
-rescales the state estimate (the loop then tracks a scaled state, up to several times the nominal's
-error), a wrong "B" or "A" where the sensor changed behaves like the nominal model; so C starts
-`c_prior` nats behind (a decision-theoretic threshold: choose C only when its posterior odds exceed
-the loss ratio). The winner changes to a hypothesis that beats it by `margin` nats and every rival by
-`separation` (x4 before `min_steps` samples); the bank closes `window` steps after the last surprise
-event. The fits only choose which blocks adapt; the adaptation is the rate-limited gradient step of
-`adaptation.adapt_step`.
+the log marginal likelihood), plus its log prior (0, or -c_prior for C). `posterior()` normalises
+exp(score): the number that goes into every step record. The winner changes to a hypothesis that beats
+it by `margin` nats and every rival by `separation` (x4 before `min_steps` samples); the bank closes
+`window` steps after the last surprise event. The fits only choose which blocks adapt; the adaptation is
+the rate-limited gradient step of `adaptation.adapt_step`.
 """
 
 from __future__ import annotations
@@ -43,18 +51,18 @@ from .models.base import LOG2PI, LatentModel
 
 #: hypothesis -> the model blocks it adapts
 HYPOTHESIS_BLOCKS: dict[str, tuple[str, ...]] = {
-    "none": (), "B": ("B",), "A": ("A",), "C": ("C",), "A+B": ("A", "B"),
+    "none": (), "gain": (), "B": ("B",), "A": ("A",), "C": ("C",), "A+B": ("A", "B"),
 }
 #: free numbers of each output-space family (the BIC penalty is k/2 log n)
-HYPOTHESIS_DOF: dict[str, int] = {"none": 0, "B": 2, "A": 4, "C": 4, "A+B": 6}
+HYPOTHESIS_DOF: dict[str, int] = {"none": 0, "gain": 1, "B": 2, "A": 4, "C": 4, "A+B": 6}
 
 
 @dataclass(frozen=True)
 class HypothesisConfig:
     """Competing structural explanations of a surprise, compared by windowed BIC."""
 
-    hypotheses: tuple[str, ...] = ("none", "B", "A", "C")
-    c_prior: float = 0.0          # nats the sensor hypothesis starts behind (module doc)
+    hypotheses: tuple[str, ...] = ("none", "gain", "B", "A", "C")
+    c_prior: float = 8.0          # nats the sensor hypothesis starts behind (module doc)
     margin: float = 2.0           # nats a hypothesis must gain over the current winner (Bayes factor e^2) ...
     separation: float = 2.0       # ... and over every rival hypothesis (else: ambiguous, keep the winner)
     window: int = 200             # the bank stays open this many steps after the last surprise event
@@ -179,6 +187,11 @@ class HypothesisBank:
         pen = 0.5 * np.log(n)
         hyps = self.cfg.hypotheses
         out: dict[str, float] = {"none": gaussian_loglik(y1 - y0 @ F0.T - np.outer(u, G0))}
+        if "gain" in hyps:
+            Z = y1 - y0 @ F0.T
+            v = np.outer(u, G0)
+            k = float(np.sum(v * Z) / max(float(np.sum(v * v)), 1e-12))
+            out["gain"] = gaussian_loglik(Z - k * v) - HYPOTHESIS_DOF["gain"] * pen
         if "B" in hyps:
             Z = y1 - y0 @ F0.T
             G = (u @ Z) / max(float(u @ u), 1e-12)
