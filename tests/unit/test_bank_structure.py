@@ -50,7 +50,8 @@ CASES = {
 
 @pytest.mark.parametrize("truth", list(CASES))
 def test_bank_recovers_the_true_block_set(truth: str) -> None:
-    cfg = HypothesisConfig(hypotheses=("none", "B", "A", "C", "A+B"))
+    # every family, and no risk prior on C (c_prior: see test_sensor_hypothesis_needs_overwhelming_odds)
+    cfg = HypothesisConfig(hypotheses=("none", "gain", "B", "A", "C", "A+B"), c_prior=0.0)
     winner, post = _decide(*_data(*CASES[truth]), cfg)
     assert winner == truth, (truth, post)
     assert abs(sum(post.values()) - 1.0) < 1e-9 and max(post, key=post.get) == truth
@@ -62,11 +63,24 @@ def test_no_shift_no_reorganisation(seed: int) -> None:
     assert winner == "none"
 
 
-def test_uniform_sensor_gain_is_taken_for_an_actuator_gain() -> None:
-    """C = k I and B = k B0 give the same output-space model: parsimony picks B (2 numbers, not 4)."""
-    sensor, _ = _decide(*_data(A0, B0, 0.7 * np.eye(2)), HypothesisConfig())
-    actuator, _ = _decide(*_data(A0, 0.7 * B0, C0), HypothesisConfig())
-    assert sensor == actuator == "B"
+def test_uniform_sensor_gain_and_actuator_gain_are_one_hypothesis() -> None:
+    """C = k I and B = k B0 give the same output-space model: both are diagnosed as a loop "gain"
+    change (1 number), which adapts no block (the two explanations ask for opposite corrections)."""
+    sensor, ps = _decide(*_data(A0, B0, 0.7 * np.eye(2)), HypothesisConfig())
+    actuator, pa = _decide(*_data(A0, 0.7 * B0, C0), HypothesisConfig())
+    assert sensor == actuator == "gain", (ps, pa)
+    assert HYPOTHESIS_BLOCKS["gain"] == ()
+
+
+def test_sensor_hypothesis_needs_overwhelming_odds() -> None:
+    """With c_prior the C score starts that many nats behind: the same data, a lower C score."""
+    ys, us = _data(*CASES["C"])
+    bank0, bank8 = HypothesisBank(HypothesisConfig(c_prior=0.0)), HypothesisBank(HypothesisConfig(c_prior=8.0))
+    for b in (bank0, bank8):
+        b.start(_model(), ys[0], 1)
+    y0, y1 = ys[:-1], ys[1:]
+    s0, s8 = bank0.fit(y0, us, y1), bank8.fit(y0, us, y1)
+    assert s0["C"] - s8["C"] == pytest.approx(8.0) and s0["A"] == s8["A"]
 
 
 def test_margin_must_be_exceeded() -> None:
