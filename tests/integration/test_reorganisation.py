@@ -1,0 +1,79 @@
+"""The reorganisation's safety mechanisms, each against the controller without it (issue 10)."""
+
+from __future__ import annotations
+
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from cfdash.core import registry
+from cfdash.core.controllers import CF_TIGHT
+from cfdash.core.scenario import load_scenario_file
+
+SUITE = Path(__file__).resolve().parents[2] / "scenarios" / "suite" / "tuning"
+
+
+def _variant(name: str, **changes):
+    spec = replace(registry.get_controller("cf"), name=name, **changes)
+    registry.register_controller(spec, replace=True)
+    return name
+
+
+@pytest.mark.slow
+def test_lockup_recovery_plan_cuts_the_violations_of_a_reversed_dynamics_shift():
+    """A2 -> A1 with |x2| <= 0.4: the wrong model drives x2 out of the box and u to its bound; the
+    10-step plan then only pushes harder. With the long-horizon recovery plan the loop gets back."""
+    sc = load_scenario_file(str(SUITE / "dynamics-reverse-x2-bound-040.json"))
+    base = registry.get_controller("cf")
+    off = _variant("cf-no-recovery", safety=replace(base.safety, lockup_steps=10**9))
+    v_on = sum(registry.run_closed_loop(sc, "cf", seed=s).metrics["violations"] for s in (0, 1))
+    v_off = sum(registry.run_closed_loop(sc, off, seed=s).metrics["violations"] for s in (0, 1))
+    assert v_on < 0.6 * v_off, (v_on, v_off)
+
+
+@pytest.mark.slow
+def test_innovation_inflation_tightens_while_the_model_is_wrong():
+    """After the reversed shift the smoothed normalised innovation squared rises, and with it the
+    margins: fewer violations than the same controller without inflation."""
+    sc = load_scenario_file(str(SUITE / "dynamics-reverse-x2-bound-040.json"))
+    off = _variant("cf-no-inflation", tighten=replace(CF_TIGHT, inflate=False))
+    betas: dict[str, list[float]] = {"cf": [], off: []}
+    viol = {}
+    for name in betas:
+        loop = registry.make_loop(sc, name, seed=0, sinks=[lambda r, n=name: betas[n].append(r.beta[1])],
+                                  plan_in_record=False)
+        viol[name] = loop.run().metrics["violations"]
+    on, no = np.array(betas["cf"]), np.array(betas[off])
+    assert np.allclose(on[:290], no[:290], rtol=0.3)          # quiet before the shift: about the same margins
+    assert on[300:340].mean() > 1.2 * no[300:340].mean()      # larger margins once the innovations grow
+    assert viol["cf"] < viol[off], viol
+
+
+def test_a_wrong_adaptation_is_undone_when_it_predicts_worse_than_the_start():
+    """Do no harm: corrupt the adapted model (A far off, hypothesis A) on a plant that never shifts;
+    the shadow filter of the starting model predicts better, so the controller returns to it."""
+    sc = registry.get_scenario("nominal").with_steps(400)
+    loop = registry.make_loop(sc, "cf", seed=0, plan_in_record=False)
+    for _ in range(50):
+        loop.step()
+    ctrl = loop.ctrl
+    theta0 = ctrl.prior.theta0.copy()
+    bad = theta0.copy()
+    bad[0:4] = [0.85, 0.3, -0.3, 0.85]            # a wrong A
+    ctrl.model.set_params(bad)
+    ctrl.hypothesis = "A"
+    ctrl.bank.winner = "A"
+    hyps = [loop.step().hypothesis for _ in range(350)]
+    assert "none" in hyps and ctrl.reverting is False
+    assert np.linalg.norm(ctrl.model.get_params() - theta0) < 1e-6
+
+
+def test_no_shift_no_reorganisation_in_closed_loop():
+    """A false alarm must not reorganise the model: on the unshifted plant the bank stays at none."""
+    for name in ("no-shift-square", "no-shift-amp15"):
+        sc = load_scenario_file(str(SUITE / f"{name}.json")).with_steps(600)
+        hyps: set[str | None] = set()
+        registry.make_loop(sc, "cf", seed=0, sinks=[lambda r, h=hyps: h.add(r.hypothesis)], plan_in_record=False).run()
+        assert hyps == {"none"}, (name, hyps)
