@@ -32,22 +32,19 @@ import argparse
 import base64
 import contextlib
 import hashlib
-import importlib
 import json
 import os
 import sys
 import time
-import traceback
 from collections import deque
 from collections.abc import Callable, Iterable, Iterator, Sequence
 from dataclasses import dataclass
 from functools import cached_property
 from typing import Any
 
-from .workers import progress_bar, worker_init
+from .workers import DEEP_FACTORY, execute, install_shared, progress_bar, worker_init
 
 BACKENDS = ("local", "ray")
-DEEP_FACTORY = "cfdash.training.cache:pretrained_deep"
 
 
 # ----------------------------------------------------------------------------- jobs and results
@@ -71,13 +68,6 @@ def scenario_hash(scenario: Any) -> str:
 
 def task_name(task: str | Callable[..., Any]) -> str:
     return task if isinstance(task, str) else f"{task.__module__}:{task.__qualname__}"
-
-
-def resolve_task(task: str | Callable[..., Any]) -> Callable[..., Any]:
-    if not isinstance(task, str):
-        return task
-    mod, _, fn = task.partition(":")
-    return getattr(importlib.import_module(mod), fn)
 
 
 @dataclass(frozen=True, eq=False)
@@ -236,48 +226,6 @@ class Journal:
 
 # ----------------------------------------------------------------------------- in a worker
 
-_SHARED_ID: Any = None
-
-
-def execute(job: Job) -> tuple[bool, Any, str | None, str | None, float]:
-    """Run one job here: (ok, value, error, traceback, wall_s); never raises for the job's own error."""
-    t0 = time.perf_counter()
-    try:
-        value = resolve_task(job.task)(job)
-        return True, value, None, None, time.perf_counter() - t0
-    except Exception as e:
-        return False, None, f"{type(e).__name__}: {e}", traceback.format_exc(), time.perf_counter() - t0
-
-
-class SharedDeep:
-    """The deep family's factory inside a worker: the driver's checkpoints for known base plants."""
-
-    def __init__(self, table: dict[tuple, tuple[dict, dict]]):
-        self.table = table
-
-    def __call__(self, scenario: Any) -> Any:
-        from ..core.models.deep import DeepModel
-        from ..core.models.deep_checkpoint import plant_key
-
-        hit = self.table.get(tuple(plant_key(scenario)))
-        if hit is None:
-            return resolve_task(DEEP_FACTORY)(scenario)
-        return DeepModel(hit[0], hit[1])
-
-
-def install_shared(table: dict | None, ident: Any = None) -> None:
-    """Make the registry's deep family use the driver's checkpoints (once per worker process)."""
-    global _SHARED_ID
-    if not table or (ident is not None and ident == _SHARED_ID):
-        return
-    from ..core import registry
-
-    fam = registry.get_model_family("deep")
-    if fam.factory == DEEP_FACTORY or isinstance(fam.factory, SharedDeep):
-        registry.register_model_family("deep", SharedDeep(table), fam.description, replace=True)
-    _SHARED_ID = ident
-
-
 def _local_worker(conn: Any, table: dict | None) -> None:
     """A local pool process: one job at a time from `conn` until None or the driver goes away."""
     worker_init()
@@ -328,7 +276,7 @@ def prepare_models(jobs: Sequence[Job], backend: str) -> dict | None:
             continue  # nothing to share: workers build it themselves
         try:
             m = fam.build(sc)
-        except Exception:  # noqa: BLE001 - the runs that need it fail with this error, each in its row
+        except Exception:  # the runs that need it fail with this error, each in its row
             continue
         if backend == "ray" and isinstance(m, DeepModel):
             table[tuple(plant_key(sc))] = (m.params, m.meta)

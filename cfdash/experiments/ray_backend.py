@@ -12,7 +12,7 @@ record a run that still fails. At most 2 x the cluster's CPUs tasks are in fligh
 on, so worker output and tracebacks reach this process's stderr (a task's stdout is redirected to its
 stderr: nothing lands in a --json stdout). `runtime_env` ({"working_dir": ..., "pip": [...]}) goes to
 `ray.init`, so the cluster need not have cfdash installed. The deep checkpoints prepared in the driver
-are put in the object store once; each worker builds its models from them (`jobs.install_shared`).
+are put in the object store once; each worker builds its models from them (`workers.install_shared`).
 """
 
 from __future__ import annotations
@@ -61,9 +61,8 @@ def ray_connect(address: str | None, workers: int, runtime_env: dict | None) -> 
 
 
 def ray_execute(job: Any, shared: list | None) -> tuple:
-    """The Ray task: one job (`jobs.execute`), its stdout sent to stderr."""
-    from .jobs import execute, install_shared
-    from .workers import worker_init
+    """The Ray task: one job (`workers.execute`), its stdout sent to stderr."""
+    from .workers import execute, install_shared, worker_init
 
     worker_init()
     if shared:
