@@ -7,6 +7,7 @@ A run that still fails after its retries fails the comparison (`jobs.JobsFailed`
 
 from __future__ import annotations
 
+import sys
 from collections.abc import Iterable
 from typing import Any
 
@@ -15,7 +16,7 @@ import numpy as np
 from ..core.metrics import METRIC_KEYS
 from ..core.registry import run_closed_loop
 from ..core.scenario import Scenario
-from .jobs import Job, JobsFailed, run_jobs
+from .jobs import Job, JobsFailed, Stats, run_jobs
 
 TASK = "cfdash.experiments.compare:metrics_task"
 
@@ -94,9 +95,12 @@ def compare(scenario: Scenario, controllers: Iterable[str], seeds: list[int], mo
     """
     controllers = list(controllers)
     jobs = {(c, s): Job(TASK, scenario, c, model, s, steps) for c in controllers for s in seeds}
+    st = Stats()
     done = {r.job.key: r for r in run_jobs(jobs.values(), backend=backend, workers=workers, ray_address=ray_address,
                                            runtime_env=runtime_env, retries=retries, progress=progress,
-                                           desc="compare")}
+                                           desc="compare", stats=st)}
+    if progress:
+        print(st.summary("compare"), file=sys.stderr)
     failed = [r for r in done.values() if not r.ok]
     if failed:
         raise JobsFailed(failed, len(done))

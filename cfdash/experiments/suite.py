@@ -50,7 +50,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from .jobs import Job, JobsFailed, add_backend_arguments, backend_options, report_failures, run_jobs
+from .jobs import Job, JobsFailed, Stats, add_backend_arguments, backend_options, report_failures, run_jobs
 
 REQUIRED = ("cf", "nominal", "oracle")
 DEFAULT_DIR = Path(__file__).resolve().parents[2] / "scenarios" / "suite"
@@ -165,8 +165,11 @@ def run_all(cases: dict[str, Any], controllers: list[str], seeds: list[int], mod
     """
     jobs = {(name, c, s): Job(TASK, sc, c, model, s, steps) for name, sc in cases.items() for c in controllers
             for s in seeds}
+    st = Stats()
     done = {r.job.key: r for r in run_jobs(jobs.values(), workers=workers, progress=progress, desc="suite",
-                                           **backend)}
+                                           stats=st, **backend)}
+    if progress:
+        print(st.summary("suite"), file=sys.stderr)
     failed = [r for r in done.values() if not r.ok]
     if failed:
         raise JobsFailed(failed, len(done))
