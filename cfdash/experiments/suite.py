@@ -190,7 +190,8 @@ def harm_of(cf: dict, nominal: dict) -> float | None:
     r = [_ratio(cf.get(k), nominal.get(k)) for k in ("rmse_x1_post", "cost_post")]
     if any(cf.get(k) is not None and not math.isfinite(cf[k]) for k in ("rmse_x1_post", "cost_post")):
         return math.inf  # cf diverged
-    return None if any(v is None for v in r) else max(r)
+    vals = [v for v in r if v is not None]
+    return None if len(vals) < len(r) else max(vals)
 
 
 def closure_of(cf: dict, nominal: dict, oracle: dict) -> float | None:
