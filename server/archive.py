@@ -67,6 +67,7 @@ def archived_run(meta: dict[str, Any], data_dir: str) -> Run:
         r.error = r.error or KILLED
     r.t = len(store)
     r.last_metrics = meta.get("metrics")
+    r.metrics_t = meta["metrics_t"] if isinstance(meta.get("metrics_t"), int) else r.t
     r.paired_with = meta.get("paired_with")
     r.shifts = list(meta.get("shifts") or [])
     r.created = float(meta.get("created") or 0.0)

@@ -32,6 +32,7 @@ MAX_HISTORY = 1000               # finished runs kept in memory (the files stay 
 MAX_SUBSCRIBERS = 64             # per run: each costs the worker a callback per step
 COMMAND_TIMEOUT_S = 10.0         # how long a command waits for the run's worker to take it
 MIN_FREE_BYTES = 1 << 20       # a new run is refused (507) when the data dir has less free space
+METRICS_DUTY = 0.1               # most of a run's time its metrics' recomputation may take (GET /runs/{id})
 MAX_LAG_S = 1.0                  # a paced run further behind its schedule than this restarts the schedule
 
 # --- telemetry pages and streams

@@ -22,6 +22,8 @@ from typing import Any
 from cfdash.core.records import RunSpec, StepRecord
 from cfdash.telemetry.store import TelemetryStore, encode
 
+from .limits import METRICS_DUTY
+
 log = logging.getLogger("cfdash.server")
 
 ACTIVE = ("running", "paused")
@@ -76,7 +78,8 @@ class Run:
         self.grpc_port: int | None = None
         self.last_metrics: dict | None = None
         self._metrics_at = -1.0
-        self._metrics_t = -1
+        self.metrics_t = -1
+        self._metrics_cost = 0.0
         self._pending_shift: list[dict] = []
 
     # --- the loop's sink (worker thread) ---
@@ -134,23 +137,34 @@ class Run:
         self.publish("state", {"id": self.id, "state": state, "t": self.t, "error": self.error})
 
     # --- readers ---
-    def metrics(self, fresh_s: float = 1.0) -> dict | None:
-        """SPEC section-4 metrics so far, recomputed at most every `fresh_s` seconds while it runs."""
+    def metrics(self, force: bool = False) -> dict | None:
+        """SPEC section-4 metrics of the run at its step `metrics_t` (the current step, normally).
+
+        Recomputed whenever the run has moved on, except that the recomputation (which holds the
+        run's lock, so the worker waits) may take at most `limits.METRICS_DUTY` of the time: on a
+        long run (18 ms at 5x10^4 steps here) a poller gets metrics at most ten computations old
+        and the run's pace does not suffer. `force`: now (the final metrics)."""
         if self.loop is None:
             return self.last_metrics
+        if self.last_metrics is not None and self.metrics_t == self.t:
+            return self.last_metrics
         now = time.monotonic()
-        if self.last_metrics is not None and (self._metrics_t == self.t or now - self._metrics_at < fresh_s):
+        if not force and self.last_metrics is not None and now - self._metrics_at < self._metrics_cost / METRICS_DUTY:
             return self.last_metrics
         with self.lock:
             if self.loop is None or len(self.loop.metrics) == 0:
                 return self.last_metrics
+            t0 = time.perf_counter()
             m = json.loads(encode(self.loop.metrics.compute()))
-            self.last_metrics, self._metrics_at, self._metrics_t = m, now, self.t
+            self._metrics_cost = time.perf_counter() - t0
+            self.last_metrics, self._metrics_at, self.metrics_t = m, now, self.t
         return m
 
     def summary(self, with_metrics: bool = True) -> dict:
-        return {"id": self.id, "state": self.state, "t": self.t,
-                "metrics": self.metrics() if with_metrics else self.last_metrics,
+        m = self.metrics() if with_metrics else self.last_metrics
+        mt = self.metrics_t   # read before t, which the worker moves on: metrics_t <= t
+        return {"id": self.id, "state": self.state, "t": self.t, "metrics": m,
+                "metrics_t": mt if mt >= 0 else None,
                 "error": self.error, **{k: self.public.get(k) for k in PUBLIC_SPEC_KEYS},
                 "paired_with": self.paired_with, "shifts": list(self.shifts),
                 "created": self.created, "ended": self.ended, "rerun_live_url": self.live_url}

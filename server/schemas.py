@@ -180,6 +180,7 @@ class RunPublic(BaseModel):
     state: RunState
     t: int
     metrics: dict[str, Any] | None = None
+    metrics_t: int | None = Field(None, description="the step count the metrics describe (t when current)")
     error: str | None = None
     scenario: str
     controller: str

@@ -218,7 +218,7 @@ class Worker(threading.Thread):
     def _finish(self, final: str, error: str | None) -> None:
         for r in self.runs:
             try:
-                r.metrics(fresh_s=0.0)
+                r.metrics(force=True)
             except Exception:   # the last metrics are a nicety; the run must still end
                 log.exception("run %s: metrics failed", r.id)
             try:

@@ -250,3 +250,29 @@ def test_a_finished_run_keeps_no_copy_of_its_scenario_in_memory(tmp_path):
         assert len(json.loads((tmp_path / f"{rid}.json").read_text())["scenario_spec"]["shifts"]) == 400
     finally:
         m.shutdown()
+
+
+def test_metrics_are_current_and_keep_counting_violations_after_divergence(client):
+    """Item 9: a run's metrics describe its current step (`metrics_t`, recomputed as the run goes,
+    at a bounded cost) instead of a second-old copy; after the state diverges to NaN every step
+    still counts as a violation."""
+    import time
+
+    rid = client.post("/runs", json={"scenario": "nominal", "controller": "nominal", "steps": None}).json()["id"]
+    wait_for(lambda: client.get(f"/runs/{rid}").json()["t"] > 300)
+    a = client.get(f"/runs/{rid}").json()
+    time.sleep(0.2)
+    b = client.get(f"/runs/{rid}").json()
+    assert b["metrics"] != a["metrics"] and b["metrics_t"] > a["metrics_t"], (a["metrics_t"], b.get("metrics_t"))
+    assert 0 < b["metrics_t"] <= b["t"]
+    client.post(f"/runs/{rid}/stop")
+    done = client.get(f"/runs/{rid}").json()
+    assert done["metrics_t"] == done["t"]
+
+    spec = {"steps": 500, "plant": PLANT, "shifts": [{"at": 50, "target": "A", "to": [[10, 0], [0, 10]]}]}
+    rid = client.post("/runs", json={"scenario_spec": spec, "controller": "nominal"}).json()["id"]
+    run = wait_for(lambda: (j := client.get(f"/runs/{rid}").json())["state"] == "finished" and j, timeout=60)
+    recs = client.get(f"/runs/{rid}/telemetry", params={"limit": 1000}).json()
+    diverged = [r for r in recs if r["x"][0] is None]
+    assert len(diverged) > 20 and all(r["violation"] for r in diverged)
+    assert run["metrics"]["violations"] == sum(r["violation"] for r in recs) >= 440
