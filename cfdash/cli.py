@@ -1,4 +1,4 @@
-"""The `cfdash` command (SPEC section 5).
+"""The `cfdash` command: closed loops, comparisons, exports, plots, the service (docs/cli.md).
 
     cfdash run      one closed loop; --json prints {"scenario", "controller", "model", "seed", "steps", "metrics"};
                     --out FILE writes the per-step table (.parquet, .csv) or the step records (.jsonl)

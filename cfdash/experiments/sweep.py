@@ -33,7 +33,7 @@ TASK = "cfdash.experiments.sweep:run_row"
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--scenarios", default="", help="comma-separated registered scenarios (e.g. abrupt,gradual)")
     p.add_argument("--scenario-file", action="append", default=[], metavar="FILE",
-                   help="scenario JSON (SPEC section 2); repeatable")
+                   help="scenario JSON file (docs/scenarios.md); repeatable")
     p.add_argument("--controllers", default="cf,nominal,robust,oracle", help="comma-separated controllers")
     p.add_argument("--models", default="linear", help="comma-separated model families (linear,deep)")
     p.add_argument("--seeds", default="0-9", help="e.g. 0-19 or 0,3,5")

@@ -26,7 +26,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
     g.add_argument("--scenario", default="nominal", choices=scenario_names(), metavar="NAME",
                    help=f"registered scenario whose base plant is used (default nominal): {', '.join(scenario_names())}")
-    g.add_argument("--scenario-file", default=None, help="scenario JSON (SPEC section 2); its base plant")
+    g.add_argument("--scenario-file", default=None, help="scenario JSON file (docs/scenarios.md); its base plant")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.add_argument("--json", action="store_true", help="print the checkpoint's metadata as JSON")
 
