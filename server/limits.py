@@ -33,6 +33,7 @@ MAX_SUBSCRIBERS = 64             # per run: each costs the worker a callback per
 COMMAND_TIMEOUT_S = 10.0         # how long a command waits for the run's worker to take it
 MIN_FREE_BYTES = 1 << 20       # a new run is refused (507) when the data dir has less free space
 METRICS_DUTY = 0.1               # most of a run's time its metrics' recomputation may take (GET /runs/{id})
+SUMMARY_EVERY_S = 2.0            # a running run's summary file is rewritten this often (and at each command)
 MAX_LAG_S = 1.0                  # a paced run further behind its schedule than this restarts the schedule
 
 # --- telemetry pages and streams

@@ -217,7 +217,7 @@ class RunManager:
                 for r in runs:
                     archive.write_summary(r, strict=True)
                 w = Worker(runs, self._loop_factory, cycle, close_files=self._close_files,
-                           on_exit=self._worker_done)
+                           on_exit=self._worker_done, save_summary=archive.write_summary)
                 for r in runs:
                     self._runs[r.id] = r
                     self._workers[r.id] = w

@@ -19,10 +19,10 @@ from typing import Any
 
 from cfdash.core.scenario import Shift
 
-from .commands import Command, InjectShift, Pause, Resume, Stop
 from . import limits
+from .commands import Command, InjectShift, Pause, Resume, Stop
 from .errors import ConflictError, RunLimitError, StorageError, describe
-from .limits import MAX_LAG_S
+from .limits import MAX_LAG_S, SUMMARY_EVERY_S
 from .run import ACTIVE, Run
 
 log = logging.getLogger("cfdash.server")
@@ -62,7 +62,8 @@ class Worker(threading.Thread):
     """
 
     def __init__(self, runs: Sequence[Run], loop_factory: Callable[[Run], Any], cycle: Cycle | None,
-                 close_files: Callable[[Run, str], None], on_exit: Callable[[Worker], None]):
+                 close_files: Callable[[Run, str], None], on_exit: Callable[[Worker], None],
+                 save_summary: Callable[[Run], None] | None = None):
         super().__init__(name=f"run-{runs[0].id}", daemon=True)
         spec = runs[0].spec
         assert spec is not None   # only archived runs have none, and they never run
@@ -73,6 +74,8 @@ class Worker(threading.Thread):
         self.loop_factory = loop_factory
         self.close_files = close_files
         self.on_exit = on_exit
+        self.save_summary = save_summary
+        self._saved_at = time.monotonic()
         self.q: queue.Queue[Pending] = queue.Queue()
         self.paused = False
         self.stopping = False
@@ -95,8 +98,16 @@ class Worker(threading.Thread):
             p.result = self._do(p.command)
         except Exception as e:   # the answer goes back to the caller
             p.error = e
+        else:
+            self._save()   # the state and shifts on disk as they are now (a kill -9 keeps them)
         finally:
             p.done.set()
+
+    def _save(self) -> None:
+        self._saved_at = time.monotonic()
+        if self.save_summary is not None:
+            for r in self.runs:
+                self.save_summary(r)
 
     def _do(self, cmd: Command) -> dict[str, Any]:
         state = self.runs[0].state
@@ -177,6 +188,7 @@ class Worker(threading.Thread):
             for r in self.runs:
                 with r.lock:
                     r.loop.inject(sh)
+            self._save()
 
     def run(self) -> None:
         final, error = "finished", None
@@ -198,6 +210,8 @@ class Worker(threading.Thread):
                 if self.steps is not None and self.runs[0].t >= self.steps:
                     break
                 self._step_all()
+                if time.monotonic() - self._saved_at >= SUMMARY_EVERY_S:
+                    self._save()
                 if period:
                     # Keep the average pace: a late step is caught up by the next ones, unless the
                     # backlog exceeds MAX_LAG_S (a long stall): then the schedule restarts from now.

@@ -38,6 +38,7 @@ idempotent, so the run manager may call it at the end of a run and again at serv
 
 from __future__ import annotations
 
+import errno
 import json
 import logging
 import math
@@ -386,13 +387,14 @@ class RerunSink:
             raise errors[0]
 
 
-def set_sinks(rec: rr.RecordingStream, sinks: list[Any], blueprint: rrb.Blueprint) -> None:
+def set_sinks(rec: rr.RecordingStream, sinks: list[Any], blueprint: rrb.Blueprint | Any) -> None:
     """`rec.set_sinks(*sinks, default_blueprint=blueprint)`, without its leak.
 
     rerun-sdk 0.41 builds the default blueprint on a stream of its own whose memory sink holds that
     stream (a cycle): it is never dropped, and keeps two threads per recording for the life of the
     process. Here the same steps are taken (`rerun.blueprint.api.create_in_memory_blueprint`), then
-    the blueprint stream is disconnected once the sinks have its data, which breaks the cycle."""
+    the blueprint stream is disconnected once the sinks have its data, which breaks the cycle.
+    `blueprint` may also be the chunks of a blueprint store (`repair_recording` copies a file's own)."""
     import rerun_bindings
     from rerun.recording_stream import RecordingStream
 
@@ -400,12 +402,57 @@ def set_sinks(rec: rr.RecordingStream, sinks: list[Any], blueprint: rrb.Blueprin
     bp_stream = RecordingStream._from_native(rerun_bindings.new_blueprint(
         application_id=app_id, make_default=False, make_thread_default=False, default_enabled=True))
     try:
-        bp_stream.set_time("blueprint", sequence=0)
-        blueprint.to_blueprint()._log_to_stream(bp_stream)
-        storage = bp_stream.memory_recording().storage
+        if hasattr(blueprint, "to_blueprint"):
+            bp_stream.set_time("blueprint", sequence=0)
+            blueprint.to_blueprint()._log_to_stream(bp_stream)
+            storage = bp_stream.memory_recording().storage
+        else:
+            storage = bp_stream.memory_recording().storage
+            bp_stream.send_chunks(blueprint)
         rerun_bindings.set_sinks(list(sinks), default_blueprint=storage, recording=rec.to_native())
     finally:
         bp_stream.disconnect()
+
+
+def repair_recording(path: str, dst: str | None = None) -> int:
+    """Rewrite the .rrd at `path` from its readable chunks into a file that verifies (`rerun rrd
+    verify`): what a killed process left has no footer, and its last message may be cut short.
+    The recording keeps its application and recording ids, and the file's own blueprint (the
+    current default one if it has none). Written to `dst`, or atomically over `path`. Returns the
+    number of data chunks written; OSError if the file cannot be read or written."""
+    import warnings
+
+    from rerun.chunk import RrdReader
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")   # "no footer/manifest": the very thing being repaired
+        try:
+            reader = RrdReader(path)
+            stores = reader.recordings()
+        except RuntimeError as e:
+            raise _os_error(e) from e
+        if not stores:
+            raise OSError(errno.EINVAL, f"no readable recording in {path}")
+        src = stores[0]
+        bps = reader.blueprints()
+        blueprint: Any = list(reader.stream(store=bps[0])) if bps else default_blueprint()
+        chunks = list(reader.stream(store=src))
+    out = dst or f"{path}.repair"
+    rec = rr.RecordingStream(src.application_id, recording_id=src.recording_id, make_default=False,
+                             make_thread_default=False, send_properties=False)
+    try:
+        set_sinks(rec, [rr.FileSink(out)], blueprint)
+        rec.send_chunks(chunks)
+        rec.flush(timeout_sec=30.0)
+    except RuntimeError as e:
+        raise _os_error(e) from e
+    finally:
+        rec.disconnect()
+        del rec
+        release_streams()
+    if dst is None:
+        os.replace(out, path)
+    return len(chunks)
 
 
 _OS_ERROR = re.compile(r"\(os error (\d+)\)")

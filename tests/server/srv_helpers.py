@@ -88,7 +88,7 @@ def stop_server(s: LiveServer, sig: int = signal.SIGTERM) -> int:
 def listening(port: int) -> list[str]:
     """The local addresses (IPv4 and IPv6, as in /proc/net/tcp*) listening on `port`."""
     out = []
-    for name, width in (("/proc/net/tcp", 8), ("/proc/net/tcp6", 32)):
+    for name in ("/proc/net/tcp", "/proc/net/tcp6"):
         try:
             rows = Path(name).read_text().splitlines()[1:]
         except OSError:

@@ -68,21 +68,23 @@ def test_recorded_runs_leave_no_threads_behind(tmp_path):
     """Item 2: every run's Rerun stream is closed and released (its RecordingStream and ChunkBatcher
     threads end), with a file sink and with a live gRPC server sink. Before: +2..4 threads per run."""
     import pytest
+    from srv_helpers import free_port
 
     from server.manager import RunManager
-    from srv_helpers import free_port
 
     for grpc in (None, free_port()):
         m = RunManager(str(tmp_path / f"d{grpc}"), max_runs=2, rerun_grpc_port=grpc)
         try:
-            rid = m.create({"scenario": "nominal", "controller": "nominal", "steps": 5})[0]
-            wait_for(lambda: m.get(rid)["state"] == "finished")
-            base = _threads()
-            for _ in range(20):
+            def one_run(m=m):
                 rid = m.create({"scenario": "nominal", "controller": "nominal", "steps": 5})[0]
                 wait_for(lambda: m.get(rid)["state"] == "finished")
+
+            one_run()
+            base = _threads()
+            for _ in range(20):
+                one_run()
             try:
-                wait_for(lambda: _threads() <= base + 3, timeout=10)
+                wait_for(lambda b=base: _threads() <= b + 3, timeout=10)
             except AssertionError:
                 pytest.fail(f"grpc={grpc}: {_threads() - base} more threads after 20 runs")
         finally:

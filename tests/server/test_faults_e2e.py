@@ -5,7 +5,10 @@ from __future__ import annotations
 
 import shutil
 import signal
+import subprocess
+import sys
 import time
+from pathlib import Path
 
 import pytest
 from srv_helpers import start_server, stop_server, tmpfs_wrap, wait_for
@@ -129,3 +132,69 @@ def test_request_bodies_are_bounded_and_the_token_comes_first(tmp_path):
         _no_500(srv)
     finally:
         _stops_cleanly(srv)
+
+
+def _verify(path) -> subprocess.CompletedProcess:
+    return subprocess.run([str(Path(sys.executable).parent / "rerun"), "rrd", "verify", str(path)],
+                          capture_output=True, text=True, timeout=120)
+
+
+def test_kill_9_then_restart_repairs_recordings_metrics_shifts_and_paused_state(tmp_path):
+    """Item 10: after kill -9, a restarted service rewrites each killed run's .rrd from its readable
+    chunks (rerun rrd verify accepts it, blueprint kept), recomputes its metrics from the telemetry
+    file, and restores its shifts and paused state from the summary file written as the run went."""
+    import json
+    import warnings
+
+    from rerun.chunk import RrdReader
+    from srv_helpers import A2
+    from srv_rrd_read import scalars_by_step
+
+    data = tmp_path / "data"
+    srv = start_server(data, "--no-demo")
+    c = srv.client()
+    a = c.post("/runs", json={"scenario": "abrupt", "steps": None, "rate_hz": 200}).json()["id"]
+    b = c.post("/runs", json={"scenario": "nominal", "controller": "nominal", "steps": None, "rate_hz": 200}).json()["id"]
+    wait_for(lambda: c.get(f"/runs/{a}").json()["t"] > 50 and c.get(f"/runs/{b}").json()["t"] > 50)
+    at_a = c.post(f"/runs/{a}/shifts", json={"target": "A", "to": A2}).json()["applies_at"]
+    at_b = c.post(f"/runs/{b}/shifts", json={"target": "C", "add": [[0.1, 0], [0, 0]]}).json()["applies_at"]
+    wait_for(lambda: c.get(f"/runs/{b}").json()["t"] > at_b + 20)
+    assert c.post(f"/runs/{b}/pause").json()["state"] == "paused"
+    wait_for(lambda: c.get(f"/runs/{a}").json()["t"] > 400, timeout=30)
+    time.sleep(0.6)
+    stop_server(srv, signal.SIGKILL)
+    assert _verify(data / f"{a}.rrd").returncode != 0                    # no footer: what the restart repairs
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        before = {rid: len(scalars_by_step(str(data / f"{rid}.rrd"), "/timeseries/state/x")) for rid in (a, b)}
+
+    srv2 = start_server(data, "--no-demo")
+    try:
+        c2 = srv2.client()
+        ra, rb = c2.get(f"/runs/{a}").json(), c2.get(f"/runs/{b}").json()
+        for run, rid in ((ra, a), (rb, b)):
+            assert run["state"] == "stopped" and "killed" in run["error"], run
+            tel = c2.get(f"/runs/{rid}/telemetry", params={"limit": 10000}).json()
+            assert run["t"] == len(tel) and run["metrics_t"] == run["t"]
+            assert run["metrics"] is not None
+            assert run["metrics"]["violations"] == sum(r["violation"] for r in tel)
+            assert run["metrics"]["max_abs_u"] == max(abs(r["u"]) for r in tel)
+            assert _verify(data / f"{rid}.rrd").returncode == 0, _verify(data / f"{rid}.rrd").stderr[-400:]
+            assert len(scalars_by_step(str(data / f"{rid}.rrd"), "/timeseries/state/x")) == before[rid]
+            assert RrdReader(str(data / f"{rid}.rrd")).blueprints(), "the blueprint was lost"
+        assert [s["at"] for s in ra["shifts"]] == [at_a] and [s["at"] for s in rb["shifts"]] == [at_b]
+        assert "paused" in rb["error"] and "paused" not in ra["error"], (ra["error"], rb["error"])
+        dl = tmp_path / "dl.rrd"
+        dl.write_bytes(c2.get(f"/runs/{a}/recording.rrd").content)
+        assert _verify(dl).returncode == 0
+        meta = json.loads((data / f"{a}.json").read_text())
+        assert meta["state"] == "stopped" and meta["metrics"] == ra["metrics"]   # repaired once, on disk
+    finally:
+        _stops_cleanly(srv2)
+    rrd_bytes = (data / f"{a}.rrd").read_bytes()
+    srv3 = start_server(data, "--no-demo")
+    try:
+        assert srv3.client().get(f"/runs/{a}").json()["error"] == ra["error"]
+        assert (data / f"{a}.rrd").read_bytes() == rrd_bytes                  # not repaired again
+    finally:
+        _stops_cleanly(srv3)
