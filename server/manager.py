@@ -24,6 +24,7 @@ import functools
 import json
 import logging
 import os
+import tempfile
 import threading
 import time
 import uuid
@@ -330,11 +331,27 @@ class RunManager:
                                      "(was the data dir removed?)")
         return run.files.recording
 
-    def flush_recording(self, run_id: str) -> None:
-        """Send a live run's buffered steps to its file (before a download of a growing file)."""
+    def recording_file(self, run_id: str) -> tuple[str, bool]:
+        """(path, temporary) of a file holding the run's complete recording: its own .rrd once the run
+        has ended; for a live run, a snapshot written now beside it, which verifies (the live file
+        has no footer yet): the caller removes it when done. 503/507 for storage faults."""
+        path = self.recording_path(run_id)
         rec = self._get(run_id).recorder
-        if rec is not None:
-            rec.flush()
+        if rec is None:
+            return path, False
+        fd, snap = tempfile.mkstemp(prefix=f".{run_id}.", suffix=".rrd.snapshot", dir=self.data_dir)
+        os.close(fd)
+        try:
+            rec.snapshot(snap)
+        except BaseException as e:
+            try:
+                os.remove(snap)
+            except OSError:
+                pass
+            if isinstance(e, OSError):
+                raise storage_error(e, f"a snapshot of the recording of run {run_id}") from None
+            raise
+        return snap, True
 
     def workers_alive(self) -> int:
         with self._lock:

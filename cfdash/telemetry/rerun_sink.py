@@ -334,6 +334,13 @@ class RerunSink:
                 except RuntimeError as e:   # e.g. a full disk: the errno back
                     raise _os_error(e) from e
 
+    def snapshot(self, dst: str) -> int:
+        """A complete copy of the recording so far at `dst`, one that verifies (the live file gets its
+        footer only when closed): the buffered steps are sent and flushed, then the file's readable
+        chunks are written out (`repair_recording`). Returns the number of data chunks."""
+        self.flush()
+        return repair_recording(self.path, dst)
+
     @property
     def steps_logged(self) -> int:
         return self._n_steps

@@ -20,7 +20,7 @@ from cfdash.telemetry.store import encode
 
 from ..commands import Command, InjectShift, Pause, Resume, Stop
 from ..deps import AuthDep, ManagerDep, RunIdDep
-from ..errors import RunLimitError
+from ..errors import RunLimitError, storage_error
 from ..limits import (
     MAX_LAST_EVENT_ID,
     MAX_LOCKSTEP_NAME,
@@ -202,16 +202,29 @@ async def _events(manager, run_id: str, since: int | None) -> AsyncIterator[byte
 
 
 @router.get("/runs/{run_id}/recording.rrd", responses={
-    200: {"description": "the run's Rerun recording", "content": {"application/octet-stream": {}}}, **ERRORS})
+    200: {"description": "the run's Rerun recording, complete (it verifies), also while the run is live",
+          "content": {"application/octet-stream": {"schema": {"type": "string", "format": "binary"}}}},
+    **ERRORS})
 def recording(run_id: RunIdDep, manager: ManagerDep) -> Response:
-    """The .rrd file; for an active run, what has been written so far (readable, footer added at the end)."""
-    path = manager.recording_path(run_id)
-    manager.flush_recording(run_id)
-    size = os.path.getsize(path)
+    """The .rrd file. For a live run, a snapshot of the steps so far, written on request, with its
+    footer (so that `rerun rrd verify` and every reader accept it); the run's own file gets its
+    footer when the run ends."""
+    path, temporary = manager.recording_file(run_id)
+    try:
+        f = open(path, "rb")   # held open: the download survives the file being removed
+    except OSError as e:
+        raise storage_error(e, f"the recording of run {run_id}") from None
+    finally:
+        if temporary:
+            try:
+                os.remove(path)   # unlinked at once: nothing is left behind, whatever the client does
+            except OSError:
+                pass
+    size = os.fstat(f.fileno()).st_size
 
-    def chunks() -> Iterator[bytes]:   # exactly `size` bytes, even while the file grows
-        left = size
-        with open(path, "rb") as f:
+    def chunks() -> Iterator[bytes]:
+        with f:
+            left = size
             while left > 0:
                 b = f.read(min(1 << 20, left))
                 if not b:
@@ -222,5 +235,3 @@ def recording(run_id: RunIdDep, manager: ManagerDep) -> Response:
     return StreamingResponse(chunks(), media_type="application/octet-stream",
                              headers={"Content-Length": str(size),
                                       "Content-Disposition": f'attachment; filename="{run_id}.rrd"'})
-
-

@@ -198,3 +198,31 @@ def test_kill_9_then_restart_repairs_recordings_metrics_shifts_and_paused_state(
         assert (data / f"{a}.rrd").read_bytes() == rrd_bytes                  # not repaired again
     finally:
         _stops_cleanly(srv3)
+
+
+def test_a_live_runs_recording_download_verifies(tmp_path):
+    """Item 12: the .rrd of a running run, downloaded, is a complete file (`rerun rrd verify`
+    accepts it) holding the steps so far; the run goes on; the files left behind are only its own."""
+    from srv_rrd_read import scalars_by_step
+
+    srv = start_server(tmp_path / "data", "--no-demo")
+    try:
+        c = srv.client()
+        rid = c.post("/runs", json={"scenario": "abrupt", "steps": None, "rate_hz": 200}).json()["id"]
+        for k in range(2):
+            wait_for(lambda k=k: c.get(f"/runs/{rid}").json()["t"] > 100 * (k + 1))
+            t = c.get(f"/runs/{rid}").json()["t"]
+            r = c.get(f"/runs/{rid}/recording.rrd")
+            assert r.status_code == 200 and int(r.headers["content-length"]) == len(r.content)
+            got = tmp_path / f"live{k}.rrd"
+            got.write_bytes(r.content)
+            v = _verify(got)
+            assert v.returncode == 0, v.stderr[-400:]
+            steps = scalars_by_step(str(got), "/timeseries/state/x")
+            assert sorted(steps) == list(range(len(steps))) and len(steps) >= t
+        assert c.get(f"/runs/{rid}").json()["state"] == "running"
+        assert sorted(p.name for p in srv.data_dir.iterdir()) == sorted(f"{rid}{e}" for e in (".json", ".jsonl", ".rrd"))
+        c.post(f"/runs/{rid}/stop")
+        assert _verify(srv.data_dir / f"{rid}.rrd").returncode == 0
+    finally:
+        _stops_cleanly(srv)
