@@ -15,8 +15,7 @@ import time
 
 import numpy as np
 
-from cfdash.core.loop import ClosedLoop
-from cfdash.core.scenario import get_scenario
+from cfdash.core.registry import get_scenario, make_loop
 
 KEYS = ("total_us", "filter_us", "adapt_us", "qp_build_us", "qp_solve_us")
 # wall-clock figures inflate on a shared machine; the thread CPU time of the whole loop.step (plant
@@ -28,13 +27,13 @@ def measure(scenario: str, controller: str, model: str, steps: int, seeds: list[
     sc = get_scenario(scenario).with_steps(steps)
     out: dict[str, list[float]] = {k: [] for k in (*KEYS, CPU)}
     for seed in seeds:
-        loop = ClosedLoop(sc, controller, model, seed, plan_in_record=False)
+        loop = make_loop(sc, controller, model, seed, plan_in_record=False)
         for _ in range(steps):
             c0 = time.thread_time()
             rec = loop.step()
             out[CPU].append((time.thread_time() - c0) * 1e6)
             for k in KEYS:
-                out[k].append(rec["timing"][k])
+                out[k].append(getattr(rec.timing, k))
     return {k: np.array(v) for k, v in out.items()}
 
 

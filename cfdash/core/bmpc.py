@@ -24,6 +24,7 @@ import osqp
 import scipy.sparse as sp
 
 INF = 1e30
+_OK = (osqp.SolverStatus.OSQP_SOLVED, osqp.SolverStatus.OSQP_SOLVED_INACCURATE)
 
 
 @dataclass(frozen=True)
@@ -170,6 +171,34 @@ class BMPC:
                         max_iter=cfg.max_iter, warm_starting=True, polishing=False, verbose=False)
         self.prev_z: np.ndarray | None = None
         self.prev_u: np.ndarray | None = None
+        # --- the hot path writes straight into the CSC data OSQP gets (no per-step permutation):
+        # csc position of every slot, and the varying slots' positions in the shapes `solve` writes
+        posA = np.empty(len(self.permA), int)
+        posA[self.permA] = np.arange(len(self.permA))
+        posP = np.empty(len(self.permP), int)
+        posP[self.permP] = np.arange(len(self.permP))
+        self._posA, self._posP = posA, posP
+        self._pos = {"B": posA[self._slots["B"]], "A": posA[self._slots["A"]],
+                     "D": np.stack([posA[self._slots["Dhi"]], posA[self._slots["Dlo"]]]),  # (2, N, nx, nz)
+                     "Pz": posP[self._slots["Pz"]]}
+        self._Ax = self.slotvalA[self.permA]
+        self._Px = self.slotvalP[self.permP]
+        # views of the bound vectors by block (rows of the dynamics, of the upper and the lower bound)
+        self._beq_l = self.l[:N * nz].reshape(N, nz)
+        self._beq_u = self.u[:N * nz].reshape(N, nz)
+        self._hi = self.u[r_hi:r_lo].reshape(N, nx)
+        self._lo = self.l[r_lo:r_s].reshape(N, nx)
+        self._q_z = self.q[:N * nz].reshape(N, nz)
+        self._lbuf = np.empty(nrow)
+        self._ubuf = np.empty(nrow)
+        self._dec_key: tuple[bytes, bytes] | None = None   # the constant decoder the cached QD/H belong to
+        self._QD: np.ndarray | None = None
+        self._H_first = True
+        # OSQP's solver object: the python wrapper's update()/solve() add about 25 us a step of argument
+        # handling around it (bound clipping, a results namespace); `solve` calls it directly and does
+        # the one thing of the wrapper that matters, clipping l and u at OSQP_INFTY
+        self._solver = getattr(self.prob, "_solver", None)
+        self._osqp_inf = float(self.prob.constant("OSQP_INFTY"))
 
     def _set_A(self, k: int, A: np.ndarray, B: np.ndarray) -> None:
         self.slotvalA[self.slot_B[k]] = -B
@@ -195,50 +224,77 @@ class BMPC:
         r: (N, nx) physical references for x_1..x_N; beta: (N, nx) tightening. `time_invariant` /
         `constant_decoder`: every trans / decs entry is the same (the model declares it)."""
         N, nz, nx = self.N, self.nz, self.nx
-        sl = self._slots
+        pos = self._pos
+        Ax = self._Ax
         if time_invariant:
             A, B, c = trans[0]   # time-invariant model over the horizon (linear family)
-            As, Bs, cs = np.broadcast_to(A, (N, nz, nz)), np.broadcast_to(B[:, 0], (N, nz)), np.broadcast_to(c, (N, nz))
+            Ax[pos["B"]] = -B[:, 0]
+            Ax[pos["A"]] = -A
+            self._beq_l[:] = c
+            self._beq_l[0] = A @ z0 + c
         else:
             As = np.array([tr[0] for tr in trans])
-            Bs = np.array([tr[1][:, 0] for tr in trans])
-            cs = np.array([tr[2] for tr in trans])
-        vA = self.slotvalA
-        vA[sl["B"]] = -Bs
-        vA[sl["A"]] = -As[1:]
-        beq = np.array(cs, dtype=float)
-        beq[0] = As[0] @ z0 + cs[0]
-        r_u, r_hi, r_lo, r_s, _ = self.rows
-        self.l[0:N * nz] = beq.ravel()
-        self.u[0:N * nz] = beq.ravel()
+            Ax[pos["B"]] = -np.array([tr[1][:, 0] for tr in trans])
+            Ax[pos["A"]] = -As[1:]
+            self._beq_l[:] = [tr[2] for tr in trans]
+            self._beq_l[0] = As[0] @ z0 + trans[0][2]
+        self._beq_u[:] = self._beq_l
         if constant_decoder:
             D, e, _ = decs[0]
-            Ds, es = np.broadcast_to(D, (N, nx, nz)), np.broadcast_to(e, (N, nx))
+            key = (D.tobytes(), e.tobytes())
+            if key != self._dec_key or self._QD is None:
+                Ds = np.broadcast_to(D, (N, nx, nz))
+                Ax[pos["D"]] = D
+                QD = np.einsum("ij,kjz->kiz", self.Qx, Ds)
+                H = 2.0 * np.einsum("kiz,kiw->kzw", Ds, QD)
+                vals = H[:, self.triu[0], self.triu[1]]
+                D_changed = not np.array_equal(self.slotvalP[self._slots["Pz"]], vals)
+                self._QD, self._dec_key = QD, key
+            else:
+                D_changed = False
+            QD = self._QD
+            es = e
         else:
             Ds = np.array([d[0] for d in decs])
             es = np.array([d[1] for d in decs])
-        vA[sl["Dhi"]] = Ds
-        vA[sl["Dlo"]] = Ds
-        self.u[r_hi:r_lo] = (self.x_max - beta - es).ravel()
-        self.l[r_lo:r_s] = (-self.x_max + beta - es).ravel()
-        QD = np.einsum("ij,kjz->kiz", self.Qx, Ds)
-        H = 2.0 * np.einsum("kiz,kiw->kzw", Ds, QD)
-        vals = H[:, self.triu[0], self.triu[1]]
-        D_changed = not np.array_equal(self.slotvalP[sl["Pz"]], vals)
+            Ax[pos["D"]] = Ds
+            QD = np.einsum("ij,kjz->kiz", self.Qx, Ds)
+            H = 2.0 * np.einsum("kiz,kiw->kzw", Ds, QD)
+            vals = H[:, self.triu[0], self.triu[1]]
+            D_changed = not np.array_equal(self.slotvalP[self._slots["Pz"]], vals)
+        np.subtract(self.x_max - beta, es, out=self._hi)
+        np.subtract(-self.x_max + beta, es, out=self._lo)
         if D_changed:
-            self.slotvalP[sl["Pz"]] = vals
-        self.q[:N * nz] = (2.0 * np.einsum("kiz,ki->kz", QD, es - r)).ravel()
-        if D_changed:
-            self.prob.update(Px=self.slotvalP[self.permP], Ax=vA[self.permA], q=self.q, l=self.l, u=self.u)
+            self.slotvalP[self._slots["Pz"]] = vals
+            self._Px[pos["Pz"]] = vals
+        self._q_z[:] = 2.0 * np.einsum("kiz,ki->kz", QD, es - r)
+        sv_ = self._solver
+        if sv_ is None:   # a wrapper without the solver object: the public API (same data)
+            if D_changed:
+                self.prob.update(Px=self._Px, Ax=Ax, q=self.q, l=self.l, u=self.u)
+            else:
+                self.prob.update(Ax=Ax, q=self.q, l=self.l, u=self.u)
         else:
-            self.prob.update(Ax=vA[self.permA], q=self.q, l=self.l, u=self.u)
+            inf = self._osqp_inf
+            sv_.update_data_vec(q=self.q, l=np.maximum(self.l, -inf, out=self._lbuf),
+                                u=np.minimum(self.u, inf, out=self._ubuf))
+            # A is sent every step, changed or not: OSQP unscales and rescales its data on a matrix
+            # update, so skipping an unchanged one moves later solutions by rounding, and through
+            # the solver's termination checks by up to 2e-4 in u (measured on abrupt-tight)
+            sv_.update_data_mat(P_x=self._Px if D_changed else None, P_i=None, A_x=Ax, A_i=None)
         t1 = time.perf_counter()
-        res = self.prob.solve(raise_error=False)
-        t2 = time.perf_counter()
-        status = res.info.status
-        sv = res.info.status_val
-        ok = sv in (osqp.SolverStatus.OSQP_SOLVED, osqp.SolverStatus.OSQP_SOLVED_INACCURATE)
-        x = res.x
+        if sv_ is None:
+            res = self.prob.solve(raise_error=False)
+            t2 = time.perf_counter()
+            info, x = res.info, res.x
+        else:
+            sv_.solve()
+            t2 = time.perf_counter()
+            info, x = sv_.info, sv_.solution.x
+        status = info.status
+        sv = info.status_val
+        iters = info.iter
+        ok = sv in _OK
         if ok and x is not None and np.all(np.isfinite(x)):
             z_plan = x[:N * nz].reshape(N, nz)
             u_plan = np.clip(x[self.iu:self.iu + N], -self.u_max, self.u_max)
@@ -257,15 +313,15 @@ class BMPC:
             self.prev_z, self.prev_u = z_plan, u_plan
             self.prob.warm_start(x=np.zeros(self.nv))
         return QPResult(u=float(u_plan[0]), z_plan=z_plan, u_plan=u_plan, status=str(status), ok=ok,
-                        iters=int(res.info.iter), solve_us=(t2 - t1) * 1e6,
+                        iters=int(iters), solve_us=(t2 - t1) * 1e6,
                         fallback=fallback)
 
     def dense_problem(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """(P, q, A, l, u) of the QP last sent to OSQP, dense and with P symmetric (for tests)."""
         nrow = self.rows[-1]
         Ad = np.zeros((nrow, self.nv))
-        np.add.at(Ad, self._pa, self.slotvalA)
+        np.add.at(Ad, self._pa, self._Ax[self._posA])
         Pu = np.zeros((self.nv, self.nv))
-        np.add.at(Pu, self._pp, self.slotvalP)
+        np.add.at(Pu, self._pp, self._Px[self._posP])
         P = Pu + Pu.T - np.diag(np.diag(Pu))
         return P, self.q.copy(), Ad, self.l.copy(), self.u.copy()
