@@ -70,6 +70,13 @@ def register_controller(spec: ControllerSpec, replace: bool = False) -> None:
     _CONTROLLERS[spec.name] = spec
 
 
+def unregister_controller(name: str) -> None:
+    """Remove a registered controller (a user's own, or an experiment's variant)."""
+    if name not in _CONTROLLERS:
+        raise ValueError(f"controller {name!r} is not registered")
+    del _CONTROLLERS[name]
+
+
 def register_model_family(name: str, factory: ModelFactory | str, description: str = "",
                           replace: bool = False) -> None:
     if _check_name(name, "model family") in _MODELS and not replace:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from collections.abc import Iterator
 from dataclasses import replace
 from pathlib import Path
 
@@ -15,30 +16,40 @@ from cfdash.core.scenario import load_scenario_file
 SUITE = Path(__file__).resolve().parents[2] / "scenarios" / "suite" / "tuning"
 
 
-def _variant(name: str, **changes):
+@pytest.fixture
+def variants() -> Iterator[list[str]]:
+    """Controllers registered by a test are removed after it (the registry is process-wide)."""
+    names: list[str] = []
+    yield names
+    for n in names:
+        registry.unregister_controller(n)
+
+
+def _variant(names: list[str], name: str, **changes) -> str:
     spec = replace(registry.get_controller("cf"), name=name, **changes)
     registry.register_controller(spec, replace=True)
+    names.append(name)
     return name
 
 
 @pytest.mark.slow
-def test_lockup_recovery_plan_cuts_the_violations_of_a_reversed_dynamics_shift():
+def test_lockup_recovery_plan_cuts_the_violations_of_a_reversed_dynamics_shift(variants):
     """A2 -> A1 with |x2| <= 0.4: the wrong model drives x2 out of the box and u to its bound; the
     10-step plan then only pushes harder. With the long-horizon recovery plan the loop gets back."""
     sc = load_scenario_file(str(SUITE / "dynamics-reverse-x2-bound-040.json"))
     base = registry.get_controller("cf")
-    off = _variant("cf-no-recovery", safety=replace(base.safety, lockup_steps=10**9))
+    off = _variant(variants, "cf-no-recovery", safety=replace(base.safety, lockup_steps=10**9))
     v_on = sum(registry.run_closed_loop(sc, "cf", seed=s).metrics["violations"] for s in (0, 1))
     v_off = sum(registry.run_closed_loop(sc, off, seed=s).metrics["violations"] for s in (0, 1))
     assert v_on < 0.6 * v_off, (v_on, v_off)
 
 
 @pytest.mark.slow
-def test_innovation_inflation_tightens_while_the_model_is_wrong():
+def test_innovation_inflation_tightens_while_the_model_is_wrong(variants):
     """After the reversed shift the smoothed normalised innovation squared rises, and with it the
     margins: fewer violations than the same controller without inflation."""
     sc = load_scenario_file(str(SUITE / "dynamics-reverse-x2-bound-040.json"))
-    off = _variant("cf-no-inflation", tighten=replace(CF_TIGHT, inflate=False))
+    off = _variant(variants, "cf-no-inflation", tighten=replace(CF_TIGHT, inflate=False))
     betas: dict[str, list[float]] = {"cf": [], off: []}
     viol = {}
     for name in betas:
