@@ -21,6 +21,7 @@ from .registry import (
     register_scenario,
     run_closed_loop,
     scenario_names,
+    unregister_controller,
 )
 from .scenario import PAPER_SCENARIOS, Scenario, ScenarioError, Shift, load_scenario_file, parse_scenario, parse_shift
 
@@ -28,4 +29,4 @@ __all__ = ["METRIC_KEYS", "PAPER_SCENARIOS", "ClosedLoop", "Controller", "Contro
            "Scenario", "ScenarioError", "Shift", "StepRecord", "build_controller", "controller_names",
            "get_controller", "get_model_family", "get_scenario", "load_scenario_file", "make_loop", "model_names",
            "parse_scenario", "parse_shift", "register_controller", "register_model_family", "register_scenario",
-           "run_closed_loop", "scenario_names"]
+           "run_closed_loop", "scenario_names", "unregister_controller"]
