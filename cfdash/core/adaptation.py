@@ -24,11 +24,29 @@ closes the step with `carry_sensitivity`.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
 import numpy as np
 
-from .models.base import Belief, LatentModel, Predictive, inv_sym
+from .models.base import Belief, LatentModel, Predictive, _eye, inv_sym
+
+_dot = np.dot
+try:   # LAPACK's gesv without np.linalg.solve's wrapper (8 us -> 1.6 us for these 2..10-square systems)
+    from numpy.linalg import _umath_linalg as _ul
+    _solve1 = _ul.solve1
+except (ImportError, AttributeError):  # pragma: no cover - another numpy layout
+    _solve1 = None
+
+
+def _solve(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """np.linalg.solve(a, b) for a square a and a vector b, bit for bit; a singular or non-finite
+    system goes through np.linalg.solve itself (its LinAlgError)."""
+    if _solve1 is not None:
+        x = _solve1(a, b, signature="dd->d")
+        if np.isfinite(x).all():
+            return x
+    return np.linalg.solve(a, b)
 
 POLICIES = ("boost", "theorem1", "constant")
 
@@ -82,12 +100,17 @@ class AdaptPrior:
 
     def indices(self, active: tuple[str, ...]) -> np.ndarray:
         """Indices of theta in the named blocks (cached: the same few tuples recur every step)."""
-        idx = self._idx.get(active)
-        if idx is None:
+        return self._sub(active)[0]
+
+    def _sub(self, active: tuple[str, ...]) -> tuple:
+        """(indices, np.ix_ of them, diag(lam) on them, lam and theta0 on them), cached per tuple."""
+        got = self._idx.get(active)
+        if got is None:
             p = len(self.theta0)
             idx = np.array(sorted(i for name in active for i in range(p)[self.blocks[name]]), dtype=int)
-            self._idx[active] = idx
-        return idx
+            got = (idx, np.ix_(idx, idx), np.diag(self.lam[idx]), self.lam[idx], self.theta0[idx])
+            self._idx[active] = got
+        return got
 
 
 @dataclass(frozen=True)
@@ -126,9 +149,14 @@ def step_size(cfg: AdaptConfig, t: int, t_event: int, s_norm: float) -> tuple[fl
     return eta, eta
 
 
+def _norm(v: np.ndarray) -> float:
+    """np.linalg.norm of a vector, bit for bit (it is sqrt(v.dot(v)) there too)."""
+    return math.sqrt(float(v.dot(v)))
+
+
 def rate_limit(step: np.ndarray, epsilon: float) -> tuple[np.ndarray, float, bool]:
     """Scale `step` onto the 2-norm ball of radius epsilon if it lies outside: (step, norm, limited)."""
-    n = float(np.linalg.norm(step))
+    n = _norm(step)
     if n > epsilon:
         return step * (epsilon / n), epsilon, True
     return step, n, False
@@ -138,38 +166,44 @@ def adapt_step(cfg: AdaptConfig, prior: AdaptPrior, state: AdaptState, model: La
                u: float, y: np.ndarray, t: int, t_event: int, s_norm: float,
                active: tuple[str, ...] | None = None, anchor: np.ndarray | None = None) -> AdaptResult:
     """One adaptation step at time t (belief over z_t, input u_t, observation y = o[t+1])."""
-    gi = model.pred_loglik_grad(belief, u, y, t, full=not cfg.scoring)
     theta = model.get_params()
     p = len(theta)
-    Sinv = inv_sym(gi.o_cov)
-    J = gi.jac
     sens = None
     if cfg.recursive and cfg.scoring and model.has_sensitivities:
         # Recursive prediction error: the belief mu_t itself depends on theta; carry
         # psi_t = dmu_t/dtheta through the filter (Kalman gain held fixed, as in RPEM).
+        # (Only the predictive covariance and the innovation of pred_loglik_grad are needed here.)
+        o_cov, innov = model.pred_innovation(belief, u, y, t)
+        Sinv = inv_sym(o_cov)
         zp, dzp, dCz, A, C = model.sensitivities(belief, u)
         psi = state.psi if state.psi is not None else np.zeros((len(zp), p))
-        dzp = dzp + A @ psi
-        J = dCz + C @ dzp
+        dzp = dzp + _dot(A, psi)
+        J = dCz + _dot(C, dzp)
         sens = (dzp, dCz)
-    JtS = J.T @ Sinv
-    info = JtS @ J
+        grad = None
+    else:
+        gi = model.pred_loglik_grad(belief, u, y, t, full=not cfg.scoring)
+        o_cov, innov, grad = gi.o_cov, gi.innov, gi.grad
+        Sinv = inv_sym(o_cov)
+        J = gi.jac
+    JtS = _dot(J.T, Sinv)
+    info = _dot(JtS, J)
     F = info if state.F is None else (1 - cfg.info_smoothing) * state.F + cfg.info_smoothing * info
-    score = JtS @ gi.innov if cfg.scoring else gi.grad
+    score = _dot(JtS, innov) if cfg.scoring else grad
     lam = prior.lam
     if active is None:
         g = score - lam * (theta - prior.theta0)
         delta = np.linalg.solve(F + np.diag(lam) + 1e-9 * np.eye(p), g)
     else:
         # only the active blocks move (Gauss-Newton on their sub-block); the others hold or go to anchor
-        ia = prior.indices(tuple(active))
+        ia, ix, lam_diag, lam_a, theta0_a = prior._sub(tuple(active))
         delta = np.zeros(p) if anchor is None else anchor - theta
         if len(ia):
-            Fa = F[np.ix_(ia, ia)] + np.diag(lam[ia])
-            ga = score[ia] - lam[ia] * (theta[ia] - prior.theta0[ia])
-            delta[ia] = np.linalg.solve(Fa, ga)
+            Fa = F[ix] + lam_diag
+            ga = score[ia] - lam_a * (theta[ia] - theta0_a)
+            delta[ia] = _solve(Fa, ga)
     eta, alpha = step_size(cfg, t, t_event, s_norm)
-    dn = float(np.linalg.norm(delta))
+    dn = _norm(delta)
     if cfg.rate_limit:
         step, n, limited = rate_limit(alpha * delta, cfg.epsilon)
     else:
@@ -184,6 +218,6 @@ def carry_sensitivity(state: AdaptState, sens: tuple[np.ndarray, np.ndarray] | N
     theta[t+1] (the filter's next update uses that same predictive)."""
     if sens is None:
         return state
-    K = (inv_sym(pred.o_cov) @ (pred.C @ pred.z_cov)).T
-    psi = (np.eye(len(K)) - K @ pred.C) @ sens[0] - K @ sens[1]
+    K = _dot(inv_sym(pred.o_cov), _dot(pred.C, pred.z_cov)).T
+    psi = _dot(_eye(len(K)) - _dot(K, pred.C), sens[0]) - _dot(K, sens[1])
     return AdaptState(state.F, psi)

@@ -231,13 +231,13 @@ class BMPC:
             Ax[pos["B"]] = -B[:, 0]
             Ax[pos["A"]] = -A
             self._beq_l[:] = c
-            self._beq_l[0] = A @ z0 + c
+            self._beq_l[0] = np.dot(A, z0) + c
         else:
             As = np.array([tr[0] for tr in trans])
             Ax[pos["B"]] = -np.array([tr[1][:, 0] for tr in trans])
             Ax[pos["A"]] = -As[1:]
             self._beq_l[:] = [tr[2] for tr in trans]
-            self._beq_l[0] = As[0] @ z0 + trans[0][2]
+            self._beq_l[0] = np.dot(As[0], z0) + trans[0][2]
         self._beq_u[:] = self._beq_l
         if constant_decoder:
             D, e, _ = decs[0]

@@ -282,7 +282,7 @@ class Controller:
         self.y_prev = y
         b = self.belief
         D0, e0, _ = m.decoder(b.mean)
-        x_hat = D0 @ b.mean + e0
+        x_hat = np.dot(D0, b.mean) + e0
         t3 = time.perf_counter()
         # linearise along the previous plan, propagate the covariance, tighten, solve
         zs, us = self.mpc.linearisation_points(b.mean)
@@ -314,7 +314,7 @@ class Controller:
                                     constant_decoder=m.constant_decoder)
         if m.constant_decoder:
             D, e, _ = decs[0]
-            x_plan = res_qp.z_plan @ D.T + e
+            x_plan = np.dot(res_qp.z_plan, D.T) + e
         else:
             x_plan = np.array([D @ zk + e for (D, e, _), zk in zip(decs, res_qp.z_plan)])
         t4 = time.perf_counter()

@@ -62,7 +62,7 @@ def propagate_cov(Sigma0: np.ndarray, As: list[np.ndarray], Qs: list[np.ndarray]
     out = []
     S = Sigma0
     for A, Q in zip(As, Qs):
-        S = A @ S @ A.T + Q
+        S = np.dot(np.dot(A, S), A.T) + Q   # == A @ S @ A.T bit for bit, cheaper for 2 x 2
         out.append(S)
     return out
 

@@ -129,6 +129,12 @@ class LatentModel(ABC):
         """`full=False` lets a model skip the covariance part of the gradient (Fisher scoring)."""
         raise NotImplementedError
 
+    def pred_innovation(self, belief: Belief, u: float, y: np.ndarray, t: int) -> tuple[np.ndarray, np.ndarray]:
+        """(o_cov, innov) of `pred_loglik_grad` (all the recursive Fisher-scoring step needs of it); a
+        model may compute them without the Jacobian, with the same arithmetic."""
+        gi = self.pred_loglik_grad(belief, u, y, t, full=False)
+        return gi.o_cov, gi.innov
+
     def sensitivities(self, belief: Belief, u: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray,
                                                                 np.ndarray]:
         """(z_pred, d z_pred/d theta at fixed belief, d(C z)/d theta at fixed z, A, C) for the recursive
@@ -149,11 +155,28 @@ class LatentModel(ABC):
         return copy.deepcopy(self)
 
 
+_dot = np.dot   # == `@` bit for bit on 1-D/2-D operands (the same BLAS call), without matmul's dispatch cost
+_EYE: dict[int, np.ndarray] = {}
+
+
+def _eye(n: int) -> np.ndarray:
+    """A shared read-only identity (the filter uses one every update)."""
+    e = _EYE.get(n)
+    if e is None:
+        e = np.eye(n)
+        e.flags.writeable = False
+        _EYE[n] = e
+    return e
+
+
 def inv_sym(S: np.ndarray) -> np.ndarray:
     """Inverse of a small SPD matrix (closed form for 2x2: this runs several times per step)."""
     if S.shape == (2, 2):
-        a, b, d = S[0, 0], S[0, 1], S[1, 1]
+        (a, b), (_, d) = S.tolist()   # Python floats: the same IEEE arithmetic as numpy scalars, cheaper
         det = a * d - b * b
+        if det != 0.0:
+            return np.array([[d / det, -b / det], [-b / det, a / det]])
+        a, b, d = S[0, 0], S[0, 1], S[1, 1]   # numpy's division-by-zero semantics (inf/nan, a warning)
         return np.array([[d, -b], [-b, a]]) / det
     return np.linalg.inv(S)
 
@@ -161,14 +184,15 @@ def inv_sym(S: np.ndarray) -> np.ndarray:
 def gauss_logpdf(e: np.ndarray, S: np.ndarray) -> tuple[float, np.ndarray, float]:
     """log N(e; 0, S), S^{-1} e, and e^T S^{-1} e."""
     if S.shape == (2, 2):
-        a, b, d = S[0, 0], S[0, 1], S[1, 1]
+        (a, b), (_, d) = S.tolist()
         det = a * d - b * b
         if det <= 0 or a <= 0:
             raise np.linalg.LinAlgError("predictive covariance is not positive definite")
-        e0, e1 = e[0], e[1]
-        g = np.array([d * e0 - b * e1, a * e1 - b * e0]) / det
-        maha = float(e0 * g[0] + e1 * g[1])
-        return -0.5 * (maha + math.log(det) + 2 * LOG2PI), g, maha
+        e0, e1 = e.tolist()
+        g0 = (d * e0 - b * e1) / det
+        g1 = (a * e1 - b * e0) / det
+        maha = e0 * g0 + e1 * g1
+        return -0.5 * (maha + math.log(det) + 2 * LOG2PI), np.array([g0, g1]), maha
     L = np.linalg.cholesky(S)
     a = np.linalg.solve(L, e)
     maha = float(a @ a)
@@ -180,20 +204,20 @@ def gauss_logpdf(e: np.ndarray, S: np.ndarray) -> tuple[float, np.ndarray, float
 def predict(model: LatentModel, b: Belief, u: float, t: int) -> Predictive:
     """EKF time update and observation predictive: z' = f(z,u), P' = A P A^T + Q, S = C P' C^T + R."""
     A, B, c = model.transition(b.mean, u, t)
-    zm = A @ b.mean + B[:, 0] * u + c
-    P = A @ b.cov @ A.T + model.process_cov(b.mean, u)
+    zm = _dot(A, b.mean) + B[:, 0] * u + c
+    P = _dot(_dot(A, b.cov), A.T) + model.process_cov(b.mean, u)
     P = 0.5 * (P + P.T)
     C, d = model.observation(zm, t + 1)
-    om = C @ zm + d
-    S = C @ P @ C.T + model.obs_cov()
+    om = _dot(C, zm) + d
+    S = _dot(_dot(C, P), C.T) + model.obs_cov()
     return Predictive(zm, P, om, 0.5 * (S + S.T), C)
 
 
 def update(model: LatentModel, pred: Predictive, y: np.ndarray) -> Belief:
     """EKF measurement update (Joseph form)."""
     C, P, S = pred.C, pred.z_cov, pred.o_cov
-    K = (inv_sym(S) @ (C @ P)).T
-    m = pred.z_mean + K @ (y - pred.o_mean)
-    IKC = np.eye(len(m)) - K @ C
-    Pn = IKC @ P @ IKC.T + K @ model.obs_cov() @ K.T
+    K = _dot(inv_sym(S), _dot(C, P)).T
+    m = pred.z_mean + _dot(K, y - pred.o_mean)
+    IKC = _eye(len(m)) - _dot(K, C)
+    Pn = _dot(_dot(IKC, P), IKC.T) + _dot(_dot(K, model.obs_cov()), K.T)
     return Belief(m, 0.5 * (Pn + Pn.T))

@@ -17,6 +17,8 @@ import numpy as np
 from ..scenario import Scenario
 from .base import Belief, GradInfo, LatentModel, gauss_logpdf, inv_sym
 
+_dot = np.dot
+
 
 class LinearModel(LatentModel):
     family = "linear"
@@ -71,7 +73,7 @@ class LinearModel(LatentModel):
     def sensitivities(self, belief: Belief, u: float):
         """zp = A mu + B u with d zp/d theta (belief fixed) and d(C z)/d theta at z = zp; and A, C."""
         mu = belief.mean
-        zp = self.A @ mu + self.B[:, 0] * u
+        zp = _dot(self.A, mu) + self.B[:, 0] * u
         dzp = np.zeros((2, 10))
         dzp[0, 0:2] = mu
         dzp[1, 2:4] = mu
@@ -81,6 +83,13 @@ class LinearModel(LatentModel):
         dCz[0, 6:8] = zp
         dCz[1, 8:10] = zp
         return zp, dzp, dCz, self.A, self.C
+
+    def pred_innovation(self, belief: Belief, u: float, y: np.ndarray, t: int) -> tuple[np.ndarray, np.ndarray]:
+        """(S, e) exactly as `pred_loglik_grad` computes them."""
+        A, C = self.A, self.C
+        zp = _dot(A, belief.mean) + self.B[:, 0] * u
+        S = _dot(_dot(C, _dot(_dot(A, belief.cov), A.T) + self.Q), C.T) + self.R
+        return S, y - _dot(C, zp)
 
     def pred_loglik_grad(self, belief: Belief, u: float, y: np.ndarray, t: int, full: bool = True) -> GradInfo:
         """Exact gradient of log N(y; C(A mu + B u), C (A P A^T + Q) C^T + R) in theta.
