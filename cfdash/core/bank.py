@@ -39,11 +39,20 @@ exp(score): the number that goes into every step record. The winner changes to a
 it by `margin` nats and every rival by `separation` (x4 before `min_steps` samples); the bank closes
 `window` steps after the last surprise event. The fits only choose which blocks adapt; the adaptation is
 the rate-limited gradient step of `adaptation.adapt_step`.
+
+Every fit above is linear least squares in w = (y0, u, y1) (C: Gauss-Newton, whose Jacobian is linear
+in w too), so it needs only the window's sufficient statistics n and M = sum w w^T (5 x 5): the bank
+keeps M recursively (one outer product in, one out as the window slides; rebuilt from the samples
+every `max_samples` slides so rounding cannot accumulate), and a refit costs the same at 300 samples
+as at 10. The scores equal the stacked-sample fits up to rounding (1e-12 nats), far below the margins.
 """
 
 from __future__ import annotations
 
+import math
+from collections import deque
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 
@@ -93,6 +102,55 @@ def gaussian_loglik(res: np.ndarray) -> float:
     return -0.5 * n * (float(np.linalg.slogdet(S)[1]) + p * (1.0 + LOG2PI))
 
 
+def _loglik_rss2(R: np.ndarray, n: int) -> np.ndarray:
+    """`gaussian_loglik` of 2-D residuals from their sums of outer products R = res^T res (H, 2, 2)."""
+    S = R / n + 1e-12 * np.eye(2)
+    det = S[:, 0, 0] * S[:, 1, 1] - S[:, 0, 1] * S[:, 1, 0]
+    bad = ~(det > 0)
+    if bad.any():   # not positive definite by rounding: the general log-determinant
+        det[bad] = np.exp(np.linalg.slogdet(S[bad])[1])
+    return -0.5 * n * (np.log(det) + 2 * (1.0 + LOG2PI))
+
+
+def _w(F: np.ndarray, G: np.ndarray) -> np.ndarray:
+    W = np.empty((2, 3))
+    W[:, :2] = F
+    W[:, 2] = G
+    return W
+
+
+try:   # LAPACK's gesv without np.linalg.solve's wrapper (these systems are 2..4 square)
+    from numpy.linalg import _umath_linalg as _ul
+except ImportError:  # pragma: no cover - another numpy layout
+    _ul = None
+
+
+def _lsq(A: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Least squares of the normal equations A x = b (A symmetric PSD, b a vector or a matrix): a direct
+    solve; the minimum-norm lstsq where that fails (A singular)."""
+    if _ul is not None:
+        with np.errstate(all="ignore"):
+            x = (_ul.solve1 if b.ndim == 1 else _ul.solve)(A, b, signature="dd->d")
+        if np.isfinite(x).all():
+            return x
+    return np.linalg.lstsq(A, b, rcond=None)[0]
+
+
+_FD_STEPS = np.vstack([np.zeros(4), np.eye(4)])
+
+
+class WindowStats(NamedTuple):
+    """Sufficient statistics of samples w_i = (y0_i (2), u_i, y1_i (2)): M = sum w w^T (5 x 5) and n."""
+
+    M: np.ndarray
+    n: int
+
+    @staticmethod
+    def of(y0: np.ndarray, u: np.ndarray, y1: np.ndarray) -> WindowStats:
+        W = np.column_stack([y0, u, y1])
+        return WindowStats(W.T @ W, len(u))
+
+
 class HypothesisBank:
     """Which part of the model should reorganise? Decided by data, in output coordinates (module doc)."""
 
@@ -103,7 +161,10 @@ class HypothesisBank:
         self.opened_at: list[int] = []
         self.anchor: np.ndarray | None = None
         self._scores: dict[str, float] = {}
-        self._buf: list[tuple[np.ndarray, float, np.ndarray]] = []
+        self._buf: deque[np.ndarray] = deque()   # the window's samples w = (y0, u, y1)
+        self._M = np.zeros((5, 5))               # sum of w w^T over the window
+        self._slides = 0                         # samples dropped since M was last rebuilt from _buf
+        self._post: tuple[dict[str, float], dict[str, float]] | None = None   # (scores, their posterior)
         self._last_y: np.ndarray | None = None
         self._c_est: np.ndarray | None = None
         self._k = 0
@@ -114,7 +175,7 @@ class HypothesisBank:
         """Close and forget: the controller returned to its starting model."""
         self.open = False
         self.winner = "none"
-        self._buf = []
+        self._clear()
         self._scores = {}
 
     def active(self) -> tuple[str, ...]:
@@ -130,7 +191,7 @@ class HypothesisBank:
         A, B, C = model.structural_matrices()
         self._A0, self._B0, self._C0 = A.copy(), B[:, 0].copy(), C.copy()
         self.anchor = model.get_params().copy()
-        self._buf = []
+        self._clear()
         self._last_y = None if y_prev is None else y_prev.copy()
         self._c_est = self._C0.copy()
         self._scores = {}
@@ -140,22 +201,46 @@ class HypothesisBank:
         self.open = True
         self.opened_at.append(t)
 
+    def _clear(self) -> None:
+        self._buf = deque()
+        self._M = np.zeros((5, 5))
+        self._slides = 0
+
+    def _push(self, y0: np.ndarray, u: float, y1: np.ndarray) -> None:
+        w = np.empty(5)
+        w[:2] = y0
+        w[2] = u
+        w[3:] = y1
+        self._buf.append(w)
+        self._M += np.outer(w, w)
+        if len(self._buf) > self.cfg.max_samples:
+            old = self._buf.popleft()
+            self._slides += 1
+            if self._slides >= self.cfg.max_samples:
+                W = np.array(self._buf)
+                self._M = W.T @ W
+                self._slides = 0
+            else:
+                self._M -= np.outer(old, old)
+
+    def window(self) -> WindowStats:
+        """The sufficient statistics of the samples in the window now."""
+        return WindowStats(self._M.copy(), len(self._buf))
+
     def observe(self, y: np.ndarray, u_prev: float, t: int, t_event: int) -> str:
         if not self.open:
             return self.winner
         if t - t_event > self.cfg.window:
             self.open = False
-            self._buf = []
+            self._clear()
             return self.winner
         if self._last_y is not None:
-            self._buf.append((self._last_y, u_prev, y.copy()))
-            if len(self._buf) > self.cfg.max_samples:
-                self._buf.pop(0)
+            self._push(self._last_y, u_prev, y)
         self._last_y = y.copy()
         self._k += 1
         n = len(self._buf)
         if n >= self.cfg.early_steps and self._k % self.cfg.every == 0:
-            self._scores = self.fit(*self._arrays())
+            self._scores = self.fit(self.window())
             self.winner = self.decide(self._scores, self.winner, n)
         return self.winner
 
@@ -172,62 +257,64 @@ class HypothesisBank:
             return current
         return best
 
-    def _arrays(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        y0 = np.array([b[0] for b in self._buf])
-        u = np.array([b[1] for b in self._buf])
-        y1 = np.array([b[2] for b in self._buf])
-        return y0, u, y1
-
-    def fit(self, y0: np.ndarray, u: np.ndarray, y1: np.ndarray) -> dict[str, float]:
-        """Score (nats: log-likelihood - BIC penalty + log prior) of each hypothesis on y1 ~ F y0 + G u."""
-        n = len(u)
+    def fit(self, y0: np.ndarray | WindowStats, u: np.ndarray | None = None,
+            y1: np.ndarray | None = None) -> dict[str, float]:
+        """Score (nats: log-likelihood - BIC penalty + log prior) of each hypothesis on y1 ~ F y0 + G u,
+        from the samples (y0 (n, 2), u (n,), y1 (n, 2)) or from their `WindowStats`."""
+        st = y0 if isinstance(y0, WindowStats) else WindowStats.of(y0, u, y1)
+        M, n = st.M, st.n
+        Sxx, Sx1, S11 = M[:3, :3], M[:3, 3:], M[3:, 3:]     # x = (y0, u): regressors; y1: targets
+        S0u, S1u, Suu = M[:2, 2], M[3:, 2], float(M[2, 2])
         A0, B0, C0 = self._A0, self._B0, self._C0
         F0 = C0 @ A0 @ np.linalg.inv(C0)
         G0 = C0 @ B0
-        pen = 0.5 * np.log(n)
         hyps = self.cfg.hypotheses
-        out: dict[str, float] = {"none": gaussian_loglik(y1 - y0 @ F0.T - np.outer(u, G0))}
-        if "gain" in hyps:
-            Z = y1 - y0 @ F0.T
-            v = np.outer(u, G0)
-            k = float(np.sum(v * Z) / max(float(np.sum(v * v)), 1e-12))
-            out["gain"] = gaussian_loglik(Z - k * v) - HYPOTHESIS_DOF["gain"] * pen
-        if "B" in hyps:
-            Z = y1 - y0 @ F0.T
-            G = (u @ Z) / max(float(u @ u), 1e-12)
-            out["B"] = gaussian_loglik(Z - np.outer(u, G)) - HYPOTHESIS_DOF["B"] * pen
+        W: dict[str, np.ndarray] = {"none": _w(F0, G0)}     # each hypothesis' fitted [F | G] (2 x 3)
+        if "gain" in hyps or "B" in hyps:
+            uZ = S1u - F0 @ S0u                        # sum u (y1 - F0 y0)
+            if "gain" in hyps:
+                W["gain"] = _w(F0, float(G0 @ uZ / max(Suu * float(G0 @ G0), 1e-12)) * G0)
+            if "B" in hyps:
+                W["B"] = _w(F0, uZ / max(Suu, 1e-12))
         if "A" in hyps:
-            Z = y1 - np.outer(u, G0)
-            F, *_ = np.linalg.lstsq(y0, Z, rcond=None)
-            out["A"] = gaussian_loglik(Z - y0 @ F) - HYPOTHESIS_DOF["A"] * pen
+            # least squares of y1 - G0 u on y0: S00 F^T = sum y0 (y1 - G0 u)^T
+            W["A"] = _w(_lsq(Sxx[:2, :2], Sx1[:2] - np.outer(S0u, G0)).T, G0)
         if "A+B" in hyps:
-            X = np.hstack([y0, u[:, None]])
-            W, *_ = np.linalg.lstsq(X, y1, rcond=None)
-            out["A+B"] = gaussian_loglik(y1 - X @ W) - HYPOTHESIS_DOF["A+B"] * pen
+            W["A+B"] = _lsq(Sxx, Sx1).T
         if "C" in hyps:
-            c = self._gauss_newton(y0, u, y1)
-            out["C"] = (gaussian_loglik(self._res_c(c, y0, u, y1).reshape(n, 2)) - HYPOTHESIS_DOF["C"] * pen
-                        - self.cfg.c_prior)
+            W["C"] = self._wc(self._gauss_newton(Sxx, Sx1))[0]
+        names = list(W)
+        Ws = np.array([W[k] for k in names])                     # (H, 2, 3)
+        WS = Ws @ Sx1
+        R = S11 - WS - WS.transpose(0, 2, 1) + Ws @ Sxx @ Ws.transpose(0, 2, 1)
+        ll = _loglik_rss2(R, n)
+        pen = 0.5 * np.log(n)
+        out: dict[str, float] = {}
+        for k, v in zip(names, ll.tolist()):
+            out[k] = v - HYPOTHESIS_DOF[k] * pen - (self.cfg.c_prior if k == "C" else 0.0)
         return out
 
-    def _res_c(self, c: np.ndarray, y0: np.ndarray, u: np.ndarray, y1: np.ndarray) -> np.ndarray:
-        C = c.reshape(2, 2)
-        F = C @ self._A0 @ np.linalg.inv(C)
-        return (y1 - y0 @ F.T - np.outer(u, C @ self._B0)).ravel()
+    def _wc(self, cs: np.ndarray) -> np.ndarray:
+        """[F | G] (k, 2, 3) of the sensor hypothesis for c (k, 4): F = C A0 C^-1, G = C B0."""
+        C = cs.reshape(-1, 2, 2)
+        return np.concatenate([C @ self._A0 @ np.linalg.inv(C), (C @ self._B0)[:, :, None]], axis=2)
 
-    def _gauss_newton(self, y0: np.ndarray, u: np.ndarray, y1: np.ndarray) -> np.ndarray:
+    def _gauss_newton(self, Sxx: np.ndarray, Sx1: np.ndarray) -> np.ndarray:
+        """Gauss-Newton on c for the residuals r_i = y1_i - W(c) x_i, W = [F(c) | G(c)], x_i = (y0_i, u_i),
+        with the forward-difference Jacobian of W (step 1e-6). J_j x_i = M_j x_i with M_j = -dW/dc_j, so
+        J^T J = [sum(M_j * M_k Sxx)] and J^T r = [sum(M_j * (Sx1^T - W Sxx))]: statistics only."""
         c = self._c_est.ravel().copy() if self._c_est is not None else self._C0.ravel().copy()
         h = 1e-6
+        S1x = Sx1.T
+        steps = _FD_STEPS * h                        # c and its four forward steps
         for _ in range(self.cfg.gn_iters):
-            r = self._res_c(c, y0, u, y1)
-            J = np.empty((len(r), 4))
-            for i in range(4):
-                cp = c.copy()
-                cp[i] += h
-                J[:, i] = (self._res_c(cp, y0, u, y1) - r) / h
-            step, *_ = np.linalg.lstsq(J, -r, rcond=None)
-            c = c + step
-            if abs(np.linalg.det(c.reshape(2, 2))) < 1e-3:   # keep C invertible
+            Ws = self._wc(c + steps)
+            Ms = (Ws[0] - Ws[1:]) / h                # -dW/dc_j (4, 2, 3)
+            JtJ = np.einsum("jab,kab->jk", Ms, Ms @ Sxx)
+            Jtr = np.einsum("jab,ab->j", Ms, S1x - Ws[0] @ Sxx)
+            c = c + _lsq(JtJ, -Jtr)
+            c0, c1, c2, c3 = c.tolist()
+            if abs(c0 * c3 - c1 * c2) < 1e-3:   # keep C invertible
                 c = self._C0.ravel().copy()
                 break
         self._c_est = c.reshape(2, 2)
@@ -243,7 +330,9 @@ class HypothesisBank:
         sc = self._scores
         if not self.open or not sc:
             return {self.winner: 1.0}
-        m = max(sc.values())
-        w = {k: float(np.exp(v - m)) for k, v in sc.items()}
-        tot = sum(w.values())
-        return {k: v / tot for k, v in w.items()}
+        if self._post is None or self._post[0] is not sc:   # the scores change only at a refit
+            m = max(sc.values())
+            w = {k: float(np.exp(v - m)) for k, v in sc.items()}
+            tot = sum(w.values())
+            self._post = (sc, {k: v / tot for k, v in w.items()})
+        return dict(self._post[1])
