@@ -186,7 +186,7 @@ class RerunSink:
         self._scores: list[dict[str, float] | None] = []
         self._hyp_names: list[str] = []
         self._hyp_last: str | None = None
-        rec = rr.RecordingStream(APP_ID, recording_id=run_id, make_default=False, make_thread_default=False)
+        rec = new_stream(APP_ID, run_id)
         sinks: list[Any] = [rr.FileSink(path)]
         if live_grpc_port is not None:
             # the server keeps recent data for late viewers: cap it, a run may go on for days
@@ -394,6 +394,21 @@ class RerunSink:
             raise errors[0]
 
 
+# rerun-sdk keeps its streams in a registry behind a mutex. Creating a stream takes that mutex while
+# holding the GIL; `flush_and_cleanup_orphaned_recordings` takes it (GIL released) and then waits
+# for the streams' batchers, which need the GIL to drop the numpy-backed arrays they were sent:
+# run concurrently, the two deadlock the process. This lock keeps them apart (a thread waiting on
+# it releases the GIL).
+_registry_lock = threading.Lock()
+
+
+def new_stream(app_id: str, recording_id: str, **kw: Any) -> rr.RecordingStream:
+    """A RecordingStream of its own (never the global or thread default), made under `_registry_lock`."""
+    with _registry_lock:
+        return rr.RecordingStream(app_id, recording_id=recording_id, make_default=False,
+                                  make_thread_default=False, **kw)
+
+
 def set_sinks(rec: rr.RecordingStream, sinks: list[Any], blueprint: rrb.Blueprint | Any) -> None:
     """`rec.set_sinks(*sinks, default_blueprint=blueprint)`, without its leak.
 
@@ -406,8 +421,9 @@ def set_sinks(rec: rr.RecordingStream, sinks: list[Any], blueprint: rrb.Blueprin
     from rerun.recording_stream import RecordingStream
 
     app_id = rec.get_application_id() or APP_ID
-    bp_stream = RecordingStream._from_native(rerun_bindings.new_blueprint(
-        application_id=app_id, make_default=False, make_thread_default=False, default_enabled=True))
+    with _registry_lock:
+        bp_stream = RecordingStream._from_native(rerun_bindings.new_blueprint(
+            application_id=app_id, make_default=False, make_thread_default=False, default_enabled=True))
     try:
         if hasattr(blueprint, "to_blueprint"):
             bp_stream.set_time("blueprint", sequence=0)
@@ -445,8 +461,7 @@ def repair_recording(path: str, dst: str | None = None) -> int:
         blueprint: Any = list(reader.stream(store=bps[0])) if bps else default_blueprint()
         chunks = list(reader.stream(store=src))
     out = dst or f"{path}.repair"
-    rec = rr.RecordingStream(src.application_id, recording_id=src.recording_id, make_default=False,
-                             make_thread_default=False, send_properties=False)
+    rec = new_stream(src.application_id, src.recording_id, send_properties=False)
     try:
         set_sinks(rec, [rr.FileSink(out)], blueprint)
         rec.send_chunks(chunks)
@@ -504,7 +519,8 @@ def _reap_forever() -> None:
         _reaper_wake.wait()
         _reaper_wake.clear()
         try:
-            rerun_bindings.flush_and_cleanup_orphaned_recordings()
+            with _registry_lock:
+                rerun_bindings.flush_and_cleanup_orphaned_recordings()
         except Exception as e:   # another live stream could not flush (a full disk): try again later
             log.debug("rerun: releasing closed streams failed (%s); retrying in 1 s", e)
             time.sleep(1.0)

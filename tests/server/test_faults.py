@@ -278,3 +278,32 @@ def test_metrics_are_current_and_keep_counting_violations_after_divergence(clien
     diverged = [r for r in recs if r["x"][0] is None]
     assert len(diverged) > 20 and all(r["violation"] for r in diverged)
     assert run["metrics"]["violations"] == sum(r["violation"] for r in recs) >= 440
+
+
+def test_runs_created_and_closed_at_once_do_not_deadlock(tmp_path):
+    """Item 2 (its fix): releasing closed Rerun streams while others are being created, on four
+    threads at once, never deadlocks (rerun's registry mutex against the GIL; see rerun_sink)."""
+    import threading
+
+    from server.manager import RunManager
+
+    m = RunManager(str(tmp_path), max_runs=4)
+    errors: list[BaseException] = []
+
+    def loop():
+        try:
+            for _ in range(25):
+                rid = m.create({"scenario": "nominal", "controller": "nominal", "steps": None})[0]
+                wait_for(lambda rid=rid: m.get(rid)["t"] >= 10)
+                m.command(rid, __import__("server.commands", fromlist=["Stop"]).Stop())
+        except BaseException as e:   # noqa: BLE001 - reported below
+            errors.append(e)
+
+    ts = [threading.Thread(target=loop, daemon=True) for _ in range(4)]
+    for t in ts:
+        t.start()
+    for t in ts:
+        t.join(120)
+    assert not any(t.is_alive() for t in ts), "deadlocked"
+    assert errors == []
+    m.shutdown()
