@@ -13,6 +13,7 @@ request validation error never echoes the input (a NaN in it could not be encode
 
 from __future__ import annotations
 
+import asyncio
 import logging
 import os
 import shutil
@@ -34,6 +35,7 @@ from cfdash.core.scenario import A1, A2, ScenarioError, parse_shift
 
 from .errors import ConflictError, RunLimitError, StorageError, UnknownRun, storage_error
 from .guard import Guard
+from .limits import SHUTDOWN_JOIN_S
 from .manager import RunManager
 from .routes import controllers, health, runs, scenarios, tables
 from .schemas import field_path
@@ -145,7 +147,8 @@ def _start_rerun_web(settings: Settings) -> tuple[subprocess.Popen | None, str |
     try:
         p = subprocess.Popen([exe, "--serve-web", "--bind", "127.0.0.1", "--web-viewer-port",
                               str(settings.rerun_web_port), proxy],
-                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
+                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True,
+                             preexec_fn=_child_signals)
     except OSError as e:
         log.error("rerun web viewer: could not start %s: %s", exe, e)
         return None, None
@@ -154,6 +157,11 @@ def _start_rerun_web(settings: Settings) -> tuple[subprocess.Popen | None, str |
     url = f"http://127.0.0.1:{settings.rerun_web_port}/?url={quote(proxy, safe='')}"
     log.info("rerun web viewer: %s", url)
     return p, url
+
+
+def _child_signals() -> None:
+    """The child gets SIGINT and SIGTERM back (`cfdash serve` blocks them in every thread)."""
+    signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT, signal.SIGTERM})
 
 
 def _killpg(p: subprocess.Popen, sig: int) -> None:
@@ -172,6 +180,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         manager = RunManager(settings.data_dir, max_runs=settings.max_runs, record=settings.record,
                              rerun_grpc_port=settings.rerun_grpc_port)
         app.state.manager = manager
+        app.state.shutting_down = asyncio.Event()   # set at the stop signal (server.cli): streams end
         app.state.panel_port = None
         app.state.rerun_web_url = None
         panel = web = None
@@ -203,12 +212,13 @@ def create_app(settings: Settings | None = None) -> FastAPI:
                         log.exception("the panel could not start; the service goes on without it")
             yield
         finally:
+            app.state.shutting_down.set()
             if panel is not None:
                 try:
                     panel.stop()
                 except Exception:
                     log.exception("panel stop failed")
-            manager.shutdown()
+            manager.shutdown(timeout=SHUTDOWN_JOIN_S)
             if web is not None:   # its own process group: the `rerun` wrapper and the viewer under it
                 _killpg(web, signal.SIGTERM)
                 try:

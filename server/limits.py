@@ -34,6 +34,8 @@ COMMAND_TIMEOUT_S = 10.0         # how long a command waits for the run's worker
 MIN_FREE_BYTES = 1 << 20       # a new run is refused (507) when the data dir has less free space
 METRICS_DUTY = 0.1               # most of a run's time its metrics' recomputation may take (GET /runs/{id})
 SUMMARY_EVERY_S = 2.0            # a running run's summary file is rewritten this often (and at each command)
+GRACEFUL_SHUTDOWN_S = 1.0        # at a stop signal, requests still running get this long (streams end at once)
+SHUTDOWN_JOIN_S = 3.0            # then the runs' workers get this long to stop and close their files
 MAX_LAG_S = 1.0                  # a paced run further behind its schedule than this restarts the schedule
 
 # --- telemetry pages and streams

@@ -12,7 +12,7 @@ import re
 from collections.abc import AsyncIterator, Iterator
 from typing import Annotated, Any
 
-from fastapi import APIRouter, Header, Query, Response
+from fastapi import APIRouter, Header, Query, Request, Response
 from fastapi.responses import StreamingResponse
 from fastapi.sse import EventSourceResponse, format_sse_event
 
@@ -107,6 +107,7 @@ def telemetry(run_id: RunIdDep, manager: ManagerDep,
 
 
 KEEPALIVE_S = 15.0
+POLL_S = 0.25          # how soon a quiet stream notices that the service is stopping
 
 
 def _sse(event: str, data: str, id: str | None = None) -> bytes:
@@ -116,7 +117,7 @@ def _sse(event: str, data: str, id: str | None = None) -> bytes:
 @router.get("/runs/{run_id}/stream", responses={
     200: {"description": "Server-Sent Events: `state`, `step` (id = t) and `shift`",
           "content": {"text/event-stream": {"schema": {"type": "string"}}}}, **ERRORS})
-async def stream(run_id: RunIdDep, manager: ManagerDep,
+async def stream(run_id: RunIdDep, manager: ManagerDep, request: Request,
                  since: Annotated[int | None, Query(ge=0, le=MAX_STEP_INDEX,
                                                     description="replay the records from this step first")] = None,
                  last_event_id: Annotated[str | None, Header(max_length=MAX_LAST_EVENT_ID)] = None,
@@ -136,11 +137,12 @@ async def stream(run_id: RunIdDep, manager: ManagerDep,
         await asyncio.to_thread(manager.telemetry_json, run_id, since, 1)
     if manager.subscriber_count(run_id) >= MAX_SUBSCRIBERS:   # refuse before the 200 goes out
         raise RunLimitError(f"run {run_id} already has {MAX_SUBSCRIBERS} open streams; close one")
-    return EventSourceResponse(_events(manager, run_id, since),
+    stopping = getattr(request.app.state, "shutting_down", None) or asyncio.Event()
+    return EventSourceResponse(_events(manager, run_id, since, stopping),
                                headers={"Cache-Control": "no-cache", "X-Accel-Buffering": "no"})
 
 
-async def _events(manager, run_id: str, since: int | None) -> AsyncIterator[bytes]:
+async def _events(manager, run_id: str, since: int | None, stopping: asyncio.Event) -> AsyncIterator[bytes]:
     loop = asyncio.get_running_loop()
     q: asyncio.Queue = asyncio.Queue(maxsize=SSE_QUEUE)
 
@@ -169,7 +171,7 @@ async def _events(manager, run_id: str, since: int | None) -> AsyncIterator[byte
         last_t = -1
         if since is not None:
             pos = since
-            while True:
+            while not stopping.is_set():
                 page = await asyncio.to_thread(manager.telemetry_json, run_id, pos, 1000)
                 for line in page:
                     yield _sse("step", line, str(pos))
@@ -179,12 +181,21 @@ async def _events(manager, run_id: str, since: int | None) -> AsyncIterator[byte
             last_t = pos - 1
         if info["state"] in FINAL:
             return
+        idle = 0.0
         while True:
             try:
-                event, data = await asyncio.wait_for(q.get(), KEEPALIVE_S)
+                event, data = await asyncio.wait_for(q.get(), POLL_S)
             except TimeoutError:
-                yield b": ping\n\n"
+                if stopping.is_set():   # the service is stopping: end now, not at uvicorn's timeout
+                    return
+                idle += POLL_S
+                if idle >= KEEPALIVE_S:
+                    idle = 0.0
+                    yield b": ping\n\n"
                 continue
+            idle = 0.0
+            if stopping.is_set():
+                return
             if isinstance(data, StepEvent):
                 t = data.record.t
                 if t <= last_t:

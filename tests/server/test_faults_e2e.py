@@ -226,3 +226,34 @@ def test_a_live_runs_recording_download_verifies(tmp_path):
         assert _verify(srv.data_dir / f"{rid}.rrd").returncode == 0
     finally:
         _stops_cleanly(srv)
+
+
+def _signal_once(tmp_path, sig, name: str) -> tuple[float | None, str, int | None, object]:
+    from srv_traffic import mixed_traffic, stop_with
+
+    srv = start_server(tmp_path / name, panel=True, log=tmp_path / f"{name}.log")   # demo and panel on
+    info = mixed_traffic(srv.base, seconds=2.0)
+    took = stop_with(srv.proc, sig)
+    if took is None:
+        stop_server(srv, signal.SIGKILL)
+    return took, srv.log.read_text(), srv.proc.returncode, (srv, info)
+
+
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM], ids=["SIGINT", "SIGTERM"])
+def test_stop_signal_after_mixed_traffic_stops_promptly_without_a_traceback(tmp_path, sig):
+    """Item 11: after mixed traffic (runs solving on several threads, SSE readers left open), SIGINT
+    and SIGTERM stop the service (target 2 s; 10 s ceiling here, measured by
+    benchmarks/service_faults.py), exit 0, no traceback, every recording closed with its footer.
+    Before: SIGINT was ignored (OSQP's handler left installed), or took 5 s for the open streams."""
+    took, log, rc, (srv, info) = _signal_once(tmp_path, sig, "sig")
+    assert took is not None, f"{signal.Signals(sig).name} ignored: {log[-2000:]}"
+    assert rc == 0 and "Traceback" not in log and "Application shutdown complete" in log, log[-3000:]
+    assert _verify(srv.data_dir / f"{info['rid']}.rrd").returncode == 0
+
+
+@pytest.mark.slow
+def test_stop_signals_hold_over_several_tries(tmp_path):
+    """Item 11, the short version of benchmarks/service_faults.py --signals 20: 3 tries of each."""
+    for i, sig in enumerate([signal.SIGINT, signal.SIGTERM] * 3):
+        took, log, rc, _ = _signal_once(tmp_path, sig, f"try{i}")
+        assert took is not None and took < 10 and rc == 0 and "Traceback" not in log, (i, took, log[-2000:])
