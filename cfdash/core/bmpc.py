@@ -24,6 +24,7 @@ import osqp
 import scipy.sparse as sp
 
 INF = 1e30
+_clip = np._core.umath.clip   # the ufunc np.clip calls, without its Python-level argument handling
 _OK = (osqp.SolverStatus.OSQP_SOLVED, osqp.SolverStatus.OSQP_SOLVED_INACCURATE)
 
 
@@ -214,8 +215,8 @@ class BMPC:
         N = self.N
         if self.prev_z is None or self.prev_u is None:
             return np.tile(z0, (N, 1)), np.zeros(N)
-        zs = np.vstack([z0, self.prev_z[1:N]])
-        us = np.concatenate([self.prev_u[1:], self.prev_u[-1:]])
+        zs = np.concatenate((z0[None], self.prev_z[1:N]))
+        us = np.concatenate((self.prev_u[1:], self.prev_u[-1:]))
         return zs, us
 
     def solve(self, z0: np.ndarray, trans: list, decs: list, r: np.ndarray, beta: np.ndarray,
@@ -233,10 +234,16 @@ class BMPC:
             self._beq_l[:] = c
             self._beq_l[0] = np.dot(A, z0) + c
         else:
-            As = np.array([tr[0] for tr in trans])
-            Ax[pos["B"]] = -np.array([tr[1][:, 0] for tr in trans])
+            As = getattr(trans, "A", None)   # the stacked form of an `Along` (the same numbers)
+            if As is not None:
+                Bs, cs = trans.B[:, :, 0], trans.c
+            else:
+                As = np.array([tr[0] for tr in trans])
+                Bs = np.array([tr[1][:, 0] for tr in trans])
+                cs = [tr[2] for tr in trans]
+            Ax[pos["B"]] = -Bs
             Ax[pos["A"]] = -As[1:]
-            self._beq_l[:] = [tr[2] for tr in trans]
+            self._beq_l[:] = cs
             self._beq_l[0] = np.dot(As[0], z0) + trans[0][2]
         self._beq_u[:] = self._beq_l
         if constant_decoder:
@@ -255,8 +262,10 @@ class BMPC:
             QD = self._QD
             es = e
         else:
-            Ds = np.array([d[0] for d in decs])
-            es = np.array([d[1] for d in decs])
+            Ds, es = getattr(decs, "D", None), getattr(decs, "e", None)
+            if Ds is None or es is None:
+                Ds = np.array([d[0] for d in decs])
+                es = np.array([d[1] for d in decs])
             Ax[pos["D"]] = Ds
             QD = np.einsum("ij,kjz->kiz", self.Qx, Ds)
             H = 2.0 * np.einsum("kiz,kiw->kzw", Ds, QD)
@@ -295,9 +304,9 @@ class BMPC:
         sv = info.status_val
         iters = info.iter
         ok = sv in _OK
-        if ok and x is not None and np.all(np.isfinite(x)):
+        if ok and x is not None and np.isfinite(x).all():
             z_plan = x[:N * nz].reshape(N, nz)
-            u_plan = np.clip(x[self.iu:self.iu + N], -self.u_max, self.u_max)
+            u_plan = _clip(x[self.iu:self.iu + N], -self.u_max, self.u_max)
             self.prev_z, self.prev_u = z_plan, u_plan
             fallback = False
         else:

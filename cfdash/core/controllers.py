@@ -146,6 +146,7 @@ class Controller:
         self.model = model
         self.mpc_cfg = spec.mpc
         self.x_max = np.asarray(scenario.x_max, float)
+        self._x_max_l = self.x_max.tolist()
         self.u_max = float(scenario.u_max)
         self.mpc = BMPC(self.mpc_cfg, model.nz, model.nx, self.x_max, self.u_max)
         self.monitor = SurpriseMonitor(spec.adapt.surprise_smoothing if spec.adapt else 0.1)
@@ -294,7 +295,7 @@ class Controller:
             z = b.mean
             for k in range(self.N):
                 A, B, c = trans[k]
-                z = A @ z + B[:, 0] * us[k] + c
+                z = np.dot(A, z) + B[:, 0] * us[k] + c
                 z_nom[k] = z
             decs = m.decoders_along(z_nom)
         if self.spec.tighten is not None:
@@ -304,7 +305,7 @@ class Controller:
             beta = tightening(self.spec.tighten, self.x_max, pv, self.monitor.s_bar)
         else:
             beta = np.zeros((self.N, m.nx))
-        outside = bool(np.any(np.abs(x_hat) > self.x_max))
+        outside = any(abs(v) > xm for v, xm in zip(x_hat.tolist(), self._x_max_l))
         saturated = abs(self.u_prev) >= self.u_max * (1.0 - 1e-2)
         self._locked = self._locked + 1 if (outside and saturated) else 0
         if self.spec.safety is not None and self._locked >= self.spec.safety.lockup_steps:
@@ -315,6 +316,9 @@ class Controller:
         if m.constant_decoder:
             D, e, _ = decs[0]
             x_plan = np.dot(res_qp.z_plan, D.T) + e
+        elif getattr(decs, "D", None) is not None and len(decs) == len(res_qp.z_plan):
+            # D_k z_k + e_k over the horizon in one stacked product (the same per-k products)
+            x_plan = np.matmul(decs.D, res_qp.z_plan[:, :, None])[:, :, 0] + decs.e
         else:
             x_plan = np.array([D @ zk + e for (D, e, _), zk in zip(decs, res_qp.z_plan)])
         t4 = time.perf_counter()

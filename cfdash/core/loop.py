@@ -42,6 +42,20 @@ class ClosedLoop:
         self.t = 0
         self.N = controller.N
         self._x_max = scenario.x_max.tolist()
+        self._r0 = 0                      # the reference r[t] for t in [_r0, _r0 + len(_r)) (computed in blocks)
+        self._r = np.empty(0)
+
+    def _reference(self, t: int) -> tuple[float, np.ndarray]:
+        """r[t] and the (N, 2) reference for x[t+1..t+N] (r, 0). The reference is elementwise in t, so a
+        block of it computed at once gives the same numbers as each step's own evaluation."""
+        N = self.N
+        i = t - self._r0
+        if i < 0 or i + N + 1 > len(self._r):
+            self._r0, i = t, 0
+            self._r = np.asarray(self.scenario.reference(np.arange(t, t + 1024 + N + 1)), dtype=float)
+        ref = np.zeros((N, 2))
+        ref[:, 0] = self._r[i + 1:i + N + 1]
+        return float(self._r[i]), ref
 
     def inject(self, shift: Shift) -> int:
         """Schedule a shift (applies from shift.at, at the earliest the next step). Returns its time."""
@@ -61,9 +75,7 @@ class ClosedLoop:
         sc, t = self.scenario, self.t
         y = self.plant.observe()
         x = self.plant.x.copy()
-        r_now = float(sc.reference(t))
-        ref = np.zeros((self.N, 2))
-        ref[:, 0] = sc.reference(np.arange(t + 1, t + self.N + 1))
+        r_now, ref = self._reference(t)
         out = self.ctrl.step(t, y, ref)
         u = out.u
         # a diverged (non-finite) state is outside every bound

@@ -29,6 +29,9 @@ class ShiftSchedule:
         # per target: (number of leading shifts folded in, their sum, the time from which it holds),
         # so a run with a shift every few hundred steps, forever, stays O(1) per step
         self._fold: dict[str, tuple[int, np.ndarray, float]] = {}
+        # per target: the last value with the times over which it holds (no shift of that target
+        # starts in between and every started one is a step), so a settled plant costs a copy a step
+        self._held: dict[str, tuple[int, float, int, object, np.ndarray]] = {}
         for s in shifts:
             self.add(s)
 
@@ -74,7 +77,24 @@ class ShiftSchedule:
         n = len(self.shifts)
         if n > 8 and t % 64 == 0:
             self._refold(target, t)
-        return self._value(target, t, n)
+        fold = self._fold.get(target)
+        h = self._held.get(target)
+        if h is not None and h[0] <= t < h[1] and h[2] == n and h[3] is fold:
+            return h[4].copy()
+        m = self._value(target, t, n)
+        # the same arithmetic gives the same value until a shift of this target starts, while every
+        # started one is a step (kappa = 1), and while the fold in use stays the one used here
+        until = np.inf if fold is None or t >= fold[2] else fold[2]
+        for s in self.shifts:
+            if s.target == target:
+                if t < s.at:
+                    until = min(until, s.at)
+                elif s.profile != "step":
+                    until = t + 1
+                    break
+        if until > t + 1:
+            self._held[target] = (t, until, n, fold, m.copy())
+        return m
 
 
 class Plant:

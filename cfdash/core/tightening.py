@@ -77,14 +77,26 @@ def plan_variances(model: LatentModel, cov0: np.ndarray, trans: list, decs: list
         Q = model.process_cov(zs[0], float(us[0]))
         covs = propagate_cov(cov0, [trans[0][0]] * N, [Q] * N)
     else:
-        Qs = [model.process_cov(zs[k], float(us[k])) for k in range(N)]
+        at = getattr(trans, "at", None)
+        qvar = getattr(trans, "qvar", None)
+        if qvar is not None and at is not None and at[0] is zs and at[1] is us and len(qvar) == N:
+            # the model evaluated Q at these very points with the transitions (`Along`): diag(qvar[k])
+            nz = qvar.shape[1]
+            Qs = np.zeros((N, nz, nz))
+            Qs[:, np.arange(nz), np.arange(nz)] = qvar
+        else:
+            Qs = [model.process_cov(zs[k], float(us[k])) for k in range(N)]
         covs = propagate_cov(cov0, [tr[0] for tr in trans], Qs)
     P = np.array(covs)
     if model.constant_decoder:
         D, _, Rx = decs[0]
         return np.einsum("ij,kjl,il->ki", D, P, D) + np.diag(Rx)
-    Ds = np.array([d[0] for d in decs])
-    return np.einsum("kij,kjl,kil->ki", Ds, P, Ds) + np.array([np.diag(d[2]) for d in decs])
+    Ds = getattr(decs, "D", None)
+    rxvar = getattr(decs, "rxvar", None)
+    if Ds is None or rxvar is None:
+        Ds = np.array([d[0] for d in decs])
+        rxvar = np.array([np.diag(d[2]) for d in decs])
+    return np.einsum("kij,kjl,kil->ki", Ds, P, Ds) + rxvar
 
 
 def tightening(cfg: TighteningConfig | None, x_max: np.ndarray, phys_vars: np.ndarray,

@@ -56,6 +56,17 @@ class GradInfo:
     innov: np.ndarray  # o - predicted mean
 
 
+class Along(list):
+    """A list of per-step tuples along a plan (what `transitions_along` / `decoders_along` return) that also
+    carries the same numbers stacked, for consumers that work on the whole horizon at once: keyword
+    arrays, e.g. A (N, nz, nz), B (N, nz, 1), c (N, nz), qvar (N, nz) (the diagonal of Q at each point)
+    and `at` = (zs, us), the points they were evaluated at; or D (N, nx, nz), e (N, nx), rxvar (N, nx)."""
+
+    def __init__(self, items, **stacked):
+        super().__init__(items)
+        self.__dict__.update(stacked)
+
+
 class LatentModel(ABC):
     """A latent state-space model the filter, the surprise and the BMPC can use.
 

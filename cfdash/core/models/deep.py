@@ -35,7 +35,7 @@ import math
 
 import numpy as np
 
-from .base import LOG2PI, Belief, GradInfo, LatentModel, gauss_logpdf
+from .base import LOG2PI, Along, Belief, GradInfo, LatentModel, gauss_logpdf
 
 LV_MIN = math.log(1e-7)
 LV_MAX = math.log(1.0)
@@ -83,10 +83,12 @@ class _Head:
         self.dm, self.din = self.K.shape
         self.H = self.W1.shape[0]
         self._memo: dict[bytes, np.ndarray] = {}
+        self._points: dict[bytes, _Point] = {}
         self.refresh()
 
     def refresh(self) -> None:
         """Rebuild the stacked output weights after K, W3 or b3 changed."""
+        self._points = {}   # points evaluated under the old output weights
         dm, din = self.dm, self.din
         Wa = np.zeros((2 * dm, din + self.H))
         Wa[:dm, :din] = self.K
@@ -109,12 +111,19 @@ class _Head:
         X[:din, 1:] = np.eye(din)
         X[din:, 0] = a2 * m2
         X[din:, 1:] = m2[:, None] * (self.W2 @ (m1[:, None] * self.W1))
+        X.flags.writeable = False
         if len(self._memo) > 256:
             self._memo.clear()
         self._memo[key] = X
         return X
 
     def point(self, a: np.ndarray) -> _Point:
+        """The head at a, memoised until the output weights change (`refresh`): the filter, the gradient
+        and the sensitivities meet the same points within a step. Its arrays are read-only."""
+        key = a.tobytes()
+        pt = self._points.get(key)
+        if pt is not None:
+            return pt
         dm, din = self.dm, self.din
         X = self.features(a)
         R = self._Wa @ X
@@ -122,7 +131,13 @@ class _Head:
         lv = out[dm:]
         live = (lv > LV_MIN) & (lv < LV_MAX)
         var = np.exp(np.minimum(np.maximum(lv, LV_MIN), LV_MAX))
-        return _Point(out[:dm], var, R[:dm, 1:], R[:, 1:], live, X[din:, 0], X[din:, 1:])
+        for arr in (R, out, live, var):
+            arr.flags.writeable = False
+        pt = _Point(out[:dm], var, R[:dm, 1:], R[:, 1:], live, X[din:, 0], X[din:, 1:])
+        if len(self._points) > 64:
+            self._points = {}
+        self._points[key] = pt
+        return pt
 
     def var(self, a: np.ndarray) -> np.ndarray:
         X = self.features(a)
@@ -198,7 +213,7 @@ class DeepModel(LatentModel):
         r = self.f.point(a)
         A = r.Jm[:, :self.nz]
         B = r.Jm[:, self.nz:]
-        c = r.mean - A @ z - B[:, 0] * u
+        c = r.mean - np.dot(A, z) - B[:, 0] * u
         self._qcache[a.tobytes()] = r.var
         return A, B, c
 
@@ -213,7 +228,7 @@ class DeepModel(LatentModel):
         z = np.asarray(z, float)
         r = self.o.point(z)
         self._R_last = _diag(r.var)
-        return r.Jm, r.mean - r.Jm @ z
+        return r.Jm, r.mean - np.dot(r.Jm, z)
 
     def obs_cov(self):
         """R at the point of the last `observation` call (the EKF always calls them in that order)."""
@@ -224,7 +239,7 @@ class DeepModel(LatentModel):
     def decoder(self, z):
         z = np.asarray(z, float)
         r = self.d.point(z)
-        return r.Jm, r.mean - r.Jm @ z, _diag(r.var)
+        return r.Jm, r.mean - np.dot(r.Jm, z), _diag(r.var)
 
     def transitions_along(self, zs, us, t):
         n, nz = len(us), self.nz
@@ -239,13 +254,13 @@ class DeepModel(LatentModel):
             self._qcache.clear()
         for k in range(n):
             self._qcache[a[k].tobytes()] = var[k]
-        return [(A[k], B[k], c[k]) for k in range(n)]
+        return Along([(A[k], B[k], c[k]) for k in range(n)], A=A, B=B, c=c, qvar=var, at=(zs, us))
 
     def decoders_along(self, zs):
         zs = np.asarray(zs, float)
         mean, var, Jm = self.d.batch(zs)
         e = mean - np.einsum("kij,kj->ki", Jm, zs)
-        return [(Jm[k], e[k], _diag(var[k])) for k in range(len(zs))]
+        return Along([(Jm[k], e[k], _diag(var[k])) for k in range(len(zs))], D=Jm, e=e, rxvar=var)
 
     def initial_belief(self) -> Belief:
         """The latent point that decodes to the origin (Newton on the decoder), covariance 0.01 I."""
@@ -369,6 +384,18 @@ class DeepModel(LatentModel):
         W, *_ = np.linalg.lstsq(np.hstack([a, one]), fz, rcond=None)
         V, *_ = np.linalg.lstsq(np.hstack([z, one]), hz, rcond=None)
         return W[:nz].T.copy(), W[nz:nz + 1].T.copy(), V[:nz].T.copy()
+
+    def pred_innovation(self, belief: Belief, u: float, y: np.ndarray, t: int) -> tuple[np.ndarray, np.ndarray]:
+        """(S, e) exactly as `pred_loglik_grad` computes them."""
+        mu, P = belief.mean, belief.cov
+        rf = self.f.point(self._za(mu, u))
+        A = rf.Jm[:, :self.nz]
+        Pp = A @ P @ A.T + _diag(rf.var)
+        Pp = 0.5 * (Pp + Pp.T)
+        ro = self.o.point(rf.mean)
+        C = ro.Jm
+        S = C @ Pp @ C.T + _diag(ro.var)
+        return 0.5 * (S + S.T), y - ro.mean
 
     def pred_loglik_grad(self, belief: Belief, u: float, y: np.ndarray, t: int, full: bool = True) -> GradInfo:
         """Exact gradient of the EKF one-step predictive log N(y; h(zp), C Pp C^T + R(zp)), where
