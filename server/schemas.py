@@ -10,9 +10,19 @@ so that the messages name the field the same way everywhere.
 from __future__ import annotations
 
 from collections.abc import Collection, Mapping
-from typing import Any, Literal
+from typing import Annotated, Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+from pydantic import (
+    BaseModel,
+    ConfigDict,
+    Discriminator,
+    Field,
+    StrictFloat,
+    StrictInt,
+    Tag,
+    ValidationError,
+    model_validator,
+)
 from pydantic_core import InitErrorDetails, PydanticCustomError
 
 from cfdash.core import registry
@@ -66,18 +76,136 @@ class Body(BaseModel):
         return data
 
 
-class RunCreate(Body):
-    """POST /runs. `steps` omitted: the scenario's length; null: until stopped. `rate_hz` null: as fast as it can."""
+def _enum(names: Any) -> Any:
+    """`json_schema_extra` publishing the registered names (read when the schema is generated)."""
+    return lambda schema: schema.update(enum=list(names()))
 
-    scenario: str | None = Field(None, description="a registered scenario name (GET /scenarios)",
-                                 max_length=limits.MAX_SCENARIO_NAME)
-    scenario_spec: dict[str, Any] | None = Field(None, description="a scenario object (SPEC section 2)")
+
+Num = StrictFloat                       # a JSON number (an int is one); not a string, not a boolean
+Int = StrictInt
+Row2 = Annotated[list[Num], Field(min_length=2, max_length=2)]
+Row1 = Annotated[list[Num], Field(min_length=1, max_length=1)]
+Mat22 = Annotated[list[Row2], Field(min_length=2, max_length=2, description="a 2x2 matrix")]
+Mat21 = Annotated[list[Row1], Field(min_length=2, max_length=2, description="a 2x1 matrix")]
+MatAny = Annotated[list[Annotated[list[Num], Field(min_length=1, max_length=2)]],
+                   Field(min_length=2, max_length=2, description="2x2 (target A, C) or 2x1 (target B)")]
+Vec2 = Annotated[list[Num], Field(min_length=2, max_length=2)]
+Positive2 = Annotated[list[Annotated[StrictFloat, Field(gt=0)]], Field(min_length=2, max_length=2)]
+
+
+def _json_matrix(rows: int, cols: int) -> dict:
+    return {"type": "array", "minItems": rows, "maxItems": rows,
+            "items": {"type": "array", "minItems": cols, "maxItems": cols, "items": {"type": "number"}}}
+
+
+# What JSON Schema can say of a shift beyond its properties: exactly one of `to`/`add`, their shape
+# by target, `tau` with profile exp (the core checks the same and names the field).
+SHIFT_RULES: dict[str, Any] = {
+    "oneOf": [{"required": ["to"]}, {"required": ["add"]}],
+    "allOf": [
+        {"if": {"properties": {"target": {"const": "B"}}, "required": ["target"]},
+         "then": {"properties": {"to": _json_matrix(2, 1), "add": _json_matrix(2, 1)}},
+         "else": {"properties": {"to": _json_matrix(2, 2), "add": _json_matrix(2, 2)}}},
+        {"if": {"properties": {"profile": {"const": "exp"}}, "required": ["profile"]},
+         "then": {"required": ["tau"]}},
+    ],
+}
+
+
+class ShiftFields(Body):
+    target: Literal["A", "B", "C"] = Field(..., description="the matrix that shifts")
+    to: MatAny = Field(None, description="the final matrix (exactly one of to, add)")        # type: ignore[assignment]
+    add: MatAny = Field(None, description="added to the matrix's value at `at`")             # type: ignore[assignment]
+    profile: Literal["step", "exp"] = Field("step", description="step: at once; exp: 1 - exp(-(t - at)/tau)")
+    tau: Annotated[StrictFloat, Field(gt=0)] = Field(None, description="time constant of profile exp")  # type: ignore[assignment]
+
+
+class ShiftSpec(ShiftFields):
+    """A shift of a scenario object (SPEC section 2)."""
+
+    model_config = ConfigDict(extra="forbid", json_schema_extra=SHIFT_RULES)
+    at: Int = Field(..., ge=0, le=limits.MAX_STEP_INDEX, description="the step it applies from")
+
+
+class PlantSpec(Body):
+    A: Mat22
+    B: Mat21
+    C: Mat22
+    rho: Num = 0.05
+    sigma_w: Annotated[StrictFloat, Field(ge=0)] = 0.01
+    sigma_v: Annotated[StrictFloat, Field(gt=0)] = 0.02
+    x0: Vec2 = Field(default_factory=lambda: [0.0, 0.0])
+
+
+class SineRef(Body):
+    kind: Literal["sine"] = "sine"
+    amplitude: Num = 1.0
+    omega: Num = 0.0628318530718
+
+
+class SquareRef(Body):
+    kind: Literal["square"]
+    amplitude: Num = 1.0
+    period: Annotated[StrictFloat, Field(gt=0)] = 200.0
+
+
+class ConstantRef(Body):
+    kind: Literal["constant"]
+    value: Num = 0.0
+
+
+def _ref_kind(v: Any) -> str:
+    kind = v.get("kind", "sine") if isinstance(v, dict) else getattr(v, "kind", "sine")
+    return kind if kind in ("sine", "square", "constant") else "sine"
+
+
+Reference = Annotated[Annotated[SineRef, Tag("sine")] | Annotated[SquareRef, Tag("square")]
+                      | Annotated[ConstantRef, Tag("constant")], Discriminator(_ref_kind)]
+UNION_TAGS = frozenset({"sine", "square", "constant"})   # left out of the field paths in messages
+
+
+class ConstraintsSpec(Body):
+    x_max: Positive2 = Field(default_factory=lambda: [3.0, 3.0])
+    u_max: Annotated[StrictFloat, Field(gt=0)] = 2.0
+
+
+class ScenarioSpec(Body):
+    """A scenario object (SPEC section 2); every key but plant.A, plant.B, plant.C has a default."""
+
+    name: str = Field("custom", min_length=1, max_length=limits.MAX_SCENARIO_NAME)
+    description: str = Field("", max_length=limits.MAX_DESCRIPTION)
+    steps: Int = Field(900, ge=1, le=limits.MAX_STEPS)
+    plant: PlantSpec
+    reference: Reference = None          # type: ignore[assignment]
+    constraints: ConstraintsSpec = None  # type: ignore[assignment]
+    shifts: list[ShiftSpec] = Field(default_factory=list, max_length=limits.MAX_SCENARIO_SHIFTS)
+
+
+class RunCreate(Body):
+    """POST /runs. `scenario` (a name, default abrupt) or `scenario_spec` (an object), not both.
+    `steps` omitted: the scenario's length; null: until stopped. `rate_hz` null: as fast as it can."""
+
+    model_config = ConfigDict(extra="forbid",
+                              json_schema_extra={"not": {"required": ["scenario", "scenario_spec"]}})
+    scenario: str = Field("abrupt", description="a registered scenario name (GET /scenarios)",
+                          max_length=limits.MAX_SCENARIO_NAME, json_schema_extra=_enum(registry.scenario_names))
+    scenario_spec: ScenarioSpec = Field(None, description="a scenario object (SPEC section 2)")  # type: ignore[assignment]
     controller: str = Field("cf", description="a registered controller (GET /controllers)",
-                            max_length=limits.MAX_CONTROLLER_NAME)
-    model: str = Field("linear", description="model family: linear | deep", max_length=limits.MAX_MODEL_NAME)
-    seed: int = Field(0, ge=0, le=limits.MAX_SEED)
-    steps: int | None = Field(None, ge=1, le=limits.MAX_STEPS)
-    rate_hz: float | None = Field(None, ge=limits.MIN_RATE_HZ, le=limits.MAX_RATE_HZ, allow_inf_nan=False)
+                            max_length=limits.MAX_CONTROLLER_NAME, json_schema_extra=_enum(registry.controller_names))
+    model: str = Field("linear", description="a model family", max_length=limits.MAX_MODEL_NAME,
+                       json_schema_extra=_enum(registry.model_names))
+    seed: Int = Field(0, ge=0, le=limits.MAX_SEED)
+    steps: Int | None = Field(None, ge=1, le=limits.MAX_STEPS)
+    rate_hz: Annotated[StrictFloat, Field(ge=limits.MIN_RATE_HZ, le=limits.MAX_RATE_HZ)] | None = None
+
+    @model_validator(mode="before")
+    @classmethod
+    def _one_scenario(cls, data: Any) -> Any:
+        if isinstance(data, Mapping) and "scenario" in data and "scenario_spec" in data:
+            raise ValidationError.from_exception_data(cls.__name__, [InitErrorDetails(
+                type=PydanticCustomError("scenario_both", "give either 'scenario' (a name) or 'scenario_spec' "
+                                                          "(an object), not both"), loc=("scenario",), input="")])
+        return data
 
     def to_run_spec(self) -> RunSpec:
         """The core's run spec; ValueError / ScenarioError naming the field for what pydantic cannot check."""
@@ -92,28 +220,12 @@ class RunCreate(Body):
                        rate_hz=self.rate_hz)
 
     def _scenario(self) -> Scenario:
-        if self.scenario is not None and self.scenario_spec is not None:
-            raise ValueError("scenario: give either 'scenario' (a name) or 'scenario_spec' (an object), not both")
         if self.scenario_spec is None:
-            return registry.get_scenario(self.scenario if self.scenario is not None else "abrupt")
-        for key, most in (("name", limits.MAX_SCENARIO_NAME), ("description", limits.MAX_DESCRIPTION)):
-            v = self.scenario_spec.get(key)
-            if isinstance(v, str) and len(v) > most:
-                raise ScenarioError(f"scenario_spec.{key}", f"at most {most} characters, got {len(v)}")
-        shifts = self.scenario_spec.get("shifts")
-        if isinstance(shifts, list) and len(shifts) > limits.MAX_SCENARIO_SHIFTS:
-            raise ScenarioError("scenario_spec.shifts",
-                                f"at most {limits.MAX_SCENARIO_SHIFTS} shifts, got {len(shifts)}")
+            return registry.get_scenario(_known(self.scenario, registry.scenario_names(), "scenario"))
         try:
-            sc = parse_scenario(self.scenario_spec)
+            return parse_scenario(self.scenario_spec.model_dump(exclude_unset=True))
         except ScenarioError as e:
             raise ScenarioError(f"scenario_spec.{e.field}" if e.field else "scenario_spec", e.message) from None
-        if sc.steps > limits.MAX_STEPS:
-            raise ScenarioError("scenario_spec.steps", f"must be <= {limits.MAX_STEPS}, got {sc.steps:.3g}")
-        for i, sh in enumerate(sc.shifts):
-            if sh.at > limits.MAX_STEP_INDEX:
-                raise ScenarioError(f"scenario_spec.shifts[{i}].at", f"must be <= {limits.MAX_STEP_INDEX}")
-        return sc
 
 
 def run_spec(body: RunCreate | Mapping[str, Any]) -> RunSpec:
@@ -148,22 +260,18 @@ def _known(name: str, known: Collection[str], field: str) -> str:
 
 def field_path(loc: tuple) -> str:
     """A pydantic error location as the dotted path the messages use: ("body", "to", 0, 1) -> "to[0][1]"."""
-    parts = [str(p) for p in loc if p not in ("body", "query", "path", "header")]
+    parts = [str(p) for p in loc if p not in ("body", "query", "path", "header") and p not in UNION_TAGS]
     out = ""
     for p in parts:
         out += f"[{p}]" if p.isdigit() else (f".{p}" if out else p)
     return out or ".".join(str(p) for p in loc)
 
 
-class ShiftCreate(Body):
+class ShiftCreate(ShiftFields):
     """POST /runs/{id}/shifts: a shift of SPEC section 2; `at` omitted or null: the next step."""
 
-    at: int | None = Field(None, ge=0, le=limits.MAX_STEP_INDEX)
-    target: str = Field(..., description="A, B or C", max_length=limits.MAX_SHIFT_WORD)
-    to: list[list[float]] | None = Field(None, description="the final matrix")
-    add: list[list[float]] | None = Field(None, description="added to the matrix's value at `at`")
-    profile: str = Field("step", description="step | exp", max_length=limits.MAX_SHIFT_WORD)
-    tau: float | None = Field(None, description="time constant of profile exp (> 0)")
+    model_config = ConfigDict(extra="forbid", json_schema_extra=SHIFT_RULES)
+    at: Int | None = Field(None, ge=0, le=limits.MAX_STEP_INDEX, description="omitted or null: the next step")
 
     def to_shift(self) -> Shift:
         """The core's shift (ScenarioError naming the field: shapes, NaN, tau > 0, ...)."""

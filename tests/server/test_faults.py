@@ -307,3 +307,55 @@ def test_runs_created_and_closed_at_once_do_not_deadlock(tmp_path):
     assert not any(t.is_alive() for t in ts), "deadlocked"
     assert errors == []
     m.shutdown()
+
+
+import pytest  # noqa: E402
+
+A2 = [[0.90, 0.24], [-0.18, 0.91]]
+
+
+@pytest.mark.parametrize("body,field", [
+    ({"scenario": "nominal", "steps": "10"}, "steps"),
+    ({"scenario": "nominal", "steps": True}, "steps"),
+    ({"scenario": "nominal", "seed": "1"}, "seed"),
+    ({"scenario": "nominal", "rate_hz": "5"}, "rate_hz"),
+    ({"scenario": "nominal", "rate_hz": True}, "rate_hz"),
+    ({"scenario": ""}, "scenario"),
+    ({"scenario_spec": {"plant": {**PLANT, "A": [["0.9", 0], [0, 1]]}}}, "scenario_spec.plant.A[0][0]"),
+    ({"scenario_spec": {"plant": {**PLANT, "B": [[True], [0.1]]}}}, "scenario_spec.plant.B[0][0]"),
+    ({"scenario_spec": {"steps": "50", "plant": PLANT}}, "scenario_spec.steps"),
+    ({"scenario_spec": {"plant": PLANT, "reference": {"kind": "square", "period": "20"}}},
+     "scenario_spec.reference.period"),
+])
+def test_numbers_are_numbers_and_names_are_known(client, body, field):
+    """Item 13: numeric strings and booleans (also in matrices) are refused, naming the field; an
+    empty or unknown name too. Before: "steps": "10" and true were taken for 10 and 1."""
+    r = client.post("/runs", json=body)
+    assert r.status_code == 422 and r.json()["field"] == field, r.text
+    assert client.get("/runs").json() == []
+
+
+@pytest.mark.parametrize("body,field", [
+    ({"target": "A", "to": [["0.9", 0.24], [-0.18, 0.91]]}, "to[0][0]"),
+    ({"target": "A", "add": [[True, 0], [0, 0]]}, "add[0][0]"),
+    ({"target": "A", "add": A2, "at": "5"}, "at"),
+    ({"target": "A", "add": A2, "profile": "exp", "tau": "3"}, "tau"),
+    ({"target": "", "to": A2}, "target"),
+])
+def test_shift_numbers_are_numbers(client, body, field):
+    rid = client.post("/runs", json={"scenario": "abrupt", "steps": None, "rate_hz": 100}).json()["id"]
+    r = client.post(f"/runs/{rid}/shifts", json=body)
+    assert r.status_code == 422 and r.json()["field"] == field, r.text
+
+
+def test_the_schema_lists_the_names_and_the_shapes(client):
+    """Item 13 (schemathesis): names are enums, matrices have their shapes, so schema-valid input
+    is accepted input."""
+    from cfdash.core import registry
+
+    comp = client.get("/openapi.json").json()["components"]["schemas"]
+    run = comp["RunCreate"]["properties"]
+    assert run["scenario"]["enum"] == registry.scenario_names()
+    assert run["controller"]["enum"] == registry.controller_names()
+    assert set(comp["ShiftCreate"]["properties"]["target"]["enum"]) == {"A", "B", "C"}
+    assert comp["PlantSpec"]["properties"]["B"]["items"]["maxItems"] == 1
