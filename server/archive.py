@@ -129,7 +129,7 @@ def metrics_from_telemetry(path: str, scenario_spec: dict, shifts: list[dict], n
             if not lines:
                 break
             for rec in decode_records(b"".join(lines)):
-                acc.add(t=rec.t, x=rec.x, u=rec.u, r=rec.r, cfi=rec.cfi, drift=rec.drift, surprise=rec.surprise,
+                acc.add(t=rec.t, x=rec.x, u=rec.u, r=rec.r, cfi=rec.cfi, drift=rec.drift, surprise=rec.surprise,  # type: ignore[arg-type]
                         violation=rec.violation, qp_ok=not rec.fallback, step_us=rec.timing.total_us)
             done += len(lines)
     return json.loads(encode(acc.compute()))

@@ -160,7 +160,8 @@ def main(args: argparse.Namespace) -> int:
     print(f"cfdash serve: http://{settings.host}:{settings.port}  (data in {settings.data_dir}; "
           f"demo {'on' if settings.demo else 'off'}; Ctrl-C or SIGTERM stops it)", file=sys.stderr)
     config = uvicorn.Config(app, host=settings.host, port=settings.port, log_level=args.log_level,
-                            timeout_graceful_shutdown=GRACEFUL_SHUTDOWN_S, lifespan="on")
+                            timeout_graceful_shutdown=GRACEFUL_SHUTDOWN_S,  # type: ignore[arg-type]
+                            lifespan="on")
 
     class Server(uvicorn.Server):
         """uvicorn's server, told of SIGINT/SIGTERM by `take_stop_signals` instead of its own handlers;

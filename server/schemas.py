@@ -114,8 +114,8 @@ SHIFT_RULES: dict[str, Any] = {
 
 class ShiftFields(Body):
     target: Literal["A", "B", "C"] = Field(..., description="the matrix that shifts")
-    to: MatAny = Field(None, description="the final matrix (exactly one of to, add)")        # type: ignore[assignment]
-    add: MatAny = Field(None, description="added to the matrix's value at `at`")             # type: ignore[assignment]
+    to: MatAny = Field(None, description="the final matrix (exactly one of to, add)")        # type: ignore[assignment, arg-type]
+    add: MatAny = Field(None, description="added to the matrix's value at `at`")             # type: ignore[assignment, arg-type]
     profile: Literal["step", "exp"] = Field("step", description="step: at once; exp: 1 - exp(-(t - at)/tau)")
     tau: Annotated[StrictFloat, Field(gt=0)] = Field(None, description="time constant of profile exp")  # type: ignore[assignment]
 

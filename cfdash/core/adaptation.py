@@ -36,7 +36,7 @@ try:   # LAPACK's gesv without np.linalg.solve's wrapper (8 us -> 1.6 us for the
     from numpy.linalg import _umath_linalg as _ul
     _solve1 = _ul.solve1
 except (ImportError, AttributeError):  # pragma: no cover - another numpy layout
-    _solve1 = None
+    _solve1 = None  # type: ignore[assignment]
 
 
 def _solve(a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -200,7 +200,7 @@ def adapt_step(cfg: AdaptConfig, prior: AdaptPrior, state: AdaptState, model: La
         delta = np.zeros(p) if anchor is None else anchor - theta
         if len(ia):
             Fa = F[ix] + lam_diag
-            ga = score[ia] - lam_a * (theta[ia] - theta0_a)
+            ga = score[ia] - lam_a * (theta[ia] - theta0_a)  # type: ignore[index]
             delta[ia] = _solve(Fa, ga)
     eta, alpha = step_size(cfg, t, t_event, s_norm)
     dn = _norm(delta)

@@ -49,7 +49,6 @@ as at 10. The scores equal the stacked-sample fits up to rounding (1e-12 nats), 
 
 from __future__ import annotations
 
-import math
 from collections import deque
 from dataclasses import dataclass
 from typing import NamedTuple
@@ -122,7 +121,7 @@ def _w(F: np.ndarray, G: np.ndarray) -> np.ndarray:
 try:   # LAPACK's gesv without np.linalg.solve's wrapper (these systems are 2..4 square)
     from numpy.linalg import _umath_linalg as _ul
 except ImportError:  # pragma: no cover - another numpy layout
-    _ul = None
+    _ul = None  # type: ignore[assignment]
 
 
 def _lsq(A: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -261,7 +260,7 @@ class HypothesisBank:
             y1: np.ndarray | None = None) -> dict[str, float]:
         """Score (nats: log-likelihood - BIC penalty + log prior) of each hypothesis on y1 ~ F y0 + G u,
         from the samples (y0 (n, 2), u (n,), y1 (n, 2)) or from their `WindowStats`."""
-        st = y0 if isinstance(y0, WindowStats) else WindowStats.of(y0, u, y1)
+        st = y0 if isinstance(y0, WindowStats) else WindowStats.of(y0, u, y1)  # type: ignore[arg-type]
         M, n = st.M, st.n
         Sxx, Sx1, S11 = M[:3, :3], M[:3, 3:], M[3:, 3:]     # x = (y0, u): regressors; y1: targets
         S0u, S1u, Suu = M[:2, 2], M[3:, 2], float(M[2, 2])

@@ -24,7 +24,7 @@ import osqp
 import scipy.sparse as sp
 
 INF = 1e30
-_clip = np._core.umath.clip   # the ufunc np.clip calls, without its Python-level argument handling
+_clip = np._core.umath.clip  # type: ignore[attr-defined]  # the ufunc np.clip calls, without its Python-level argument handling
 _OK = (osqp.SolverStatus.OSQP_SOLVED, osqp.SolverStatus.OSQP_SOLVED_INACCURATE)
 
 
@@ -236,7 +236,7 @@ class BMPC:
         else:
             As = getattr(trans, "A", None)   # the stacked form of an `Along` (the same numbers)
             if As is not None:
-                Bs, cs = trans.B[:, :, 0], trans.c
+                Bs, cs = trans.B[:, :, 0], trans.c  # type: ignore[attr-defined]
             else:
                 As = np.array([tr[0] for tr in trans])
                 Bs = np.array([tr[1][:, 0] for tr in trans])
@@ -262,7 +262,7 @@ class BMPC:
             QD = self._QD
             es = e
         else:
-            Ds, es = getattr(decs, "D", None), getattr(decs, "e", None)
+            Ds, es = getattr(decs, "D", None), getattr(decs, "e", None)  # type: ignore[assignment]
             if Ds is None or es is None:
                 Ds = np.array([d[0] for d in decs])
                 es = np.array([d[1] for d in decs])

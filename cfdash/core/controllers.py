@@ -318,7 +318,7 @@ class Controller:
             x_plan = np.dot(res_qp.z_plan, D.T) + e
         elif getattr(decs, "D", None) is not None and len(decs) == len(res_qp.z_plan):
             # D_k z_k + e_k over the horizon in one stacked product (the same per-k products)
-            x_plan = np.matmul(decs.D, res_qp.z_plan[:, :, None])[:, :, 0] + decs.e
+            x_plan = np.matmul(decs.D, res_qp.z_plan[:, :, None])[:, :, 0] + decs.e  # type: ignore[attr-defined]
         else:
             x_plan = np.array([D @ zk + e for (D, e, _), zk in zip(decs, res_qp.z_plan)])
         t4 = time.perf_counter()

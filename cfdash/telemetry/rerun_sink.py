@@ -364,7 +364,7 @@ class RerunSink:
                 first: BaseException | None = _os_error(e)
             else:
                 first = None
-            rec, self._rec = self._rec, None
+            rec, self._rec = self._rec, None  # type: ignore[assignment]
         errors: list[BaseException] = []
         held = [rec]      # the helper takes the last reference: the stream is dropped when it is done
         del rec
@@ -420,7 +420,7 @@ def set_sinks(rec: rr.RecordingStream, sinks: list[Any], blueprint: rrb.Blueprin
     import rerun_bindings
     from rerun.recording_stream import RecordingStream
 
-    app_id = rec.get_application_id() or APP_ID
+    app_id = rec.get_application_id() or APP_ID  # type: ignore[misc]
     with _registry_lock:
         bp_stream = RecordingStream._from_native(rerun_bindings.new_blueprint(
             application_id=app_id, make_default=False, make_thread_default=False, default_enabled=True))
@@ -431,7 +431,7 @@ def set_sinks(rec: rr.RecordingStream, sinks: list[Any], blueprint: rrb.Blueprin
             storage = bp_stream.memory_recording().storage
         else:
             storage = bp_stream.memory_recording().storage
-            bp_stream.send_chunks(blueprint)
+            bp_stream.send_chunks(blueprint)  # type: ignore[arg-type]
         rerun_bindings.set_sinks(list(sinks), default_blueprint=storage, recording=rec.to_native())
     finally:
         bp_stream.disconnect()
