@@ -32,7 +32,7 @@ def main() -> None:
     ap.add_argument("--anchor-dir", default=os.path.join(HERE, "..", "..", "shared", "bench"))
     a = ap.parse_args()
     sys.path.insert(0, os.path.abspath(a.anchor_dir))
-    import anchor_mpc as anchor  # noqa: E402
+    import anchor_mpc as anchor
 
     import cfdash
 
