@@ -29,7 +29,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .models.base import Belief, LatentModel, Predictive, _eye, inv_sym
+from .models.base import Belief, LatentModel, Predictive, _eye, fast_init, inv_sym
 
 _dot = np.dot
 try:   # LAPACK's gesv without np.linalg.solve's wrapper (8 us -> 1.6 us for these 2..10-square systems)
@@ -113,6 +113,7 @@ class AdaptPrior:
         return got
 
 
+@fast_init
 @dataclass(frozen=True)
 class AdaptState:
     """What the adaptation carries between steps."""
@@ -121,6 +122,7 @@ class AdaptState:
     psi: np.ndarray | None = None   # d mu_t / d theta (nz, p), the belief's sensitivity
 
 
+@fast_init
 @dataclass(frozen=True)
 class AdaptReport:
     alpha: float
@@ -131,6 +133,7 @@ class AdaptReport:
     limited: bool       # the rate limit scaled the step
 
 
+@fast_init
 @dataclass(frozen=True)
 class AdaptResult:
     theta: np.ndarray

@@ -194,6 +194,7 @@ class BMPC:
         self._ubuf = np.empty(nrow)
         self._dec_key: tuple[bytes, bytes] | None = None   # the constant decoder the cached QD/H belong to
         self._QD: np.ndarray | None = None
+        self._qd_diag: np.ndarray | None = None
         self._H_first = True
         # OSQP's solver object: the python wrapper's update()/solve() add about 25 us a step of argument
         # handling around it (bound clipping, a results namespace); `solve` calls it directly and does
@@ -257,6 +258,10 @@ class BMPC:
                 vals = H[:, self.triu[0], self.triu[1]]
                 D_changed = not np.array_equal(self.slotvalP[self._slots["Pz"]], vals)
                 self._QD, self._dec_key = QD, key
+                # Q D diagonal (D = I, Q diagonal): each q entry has one nonzero product
+                self._qd_diag = (np.diagonal(QD, axis1=1, axis2=2).copy()
+                                 if nx == nz and not np.any(QD - np.einsum("kii->ki", QD)[:, :, None]
+                                                            * np.eye(nx)) else None)
             else:
                 D_changed = False
             QD = self._QD
@@ -276,7 +281,17 @@ class BMPC:
         if D_changed:
             self.slotvalP[self._slots["Pz"]] = vals
             self._Px[pos["Pz"]] = vals
-        self._q_z[:] = 2.0 * np.einsum("kiz,ki->kz", QD, es - r)
+        w = es - r
+        qd = self._qd_diag if constant_decoder else None
+        if qd is not None:
+            # == the einsum below: the other product of each sum is 0 * w (exactly 0 for finite w)
+            qz = qd * w
+            if np.isfinite(qz).all():
+                np.multiply(2.0, qz, out=self._q_z)
+            else:
+                self._q_z[:] = 2.0 * np.einsum("kiz,ki->kz", QD, w)
+        else:
+            self._q_z[:] = 2.0 * np.einsum("kiz,ki->kz", QD, w)
         sv_ = self._solver
         if sv_ is None:   # a wrapper without the solver object: the public API (same data)
             if D_changed:

@@ -27,7 +27,7 @@ import numpy as np
 from .adaptation import AdaptConfig, AdaptPrior, AdaptState, adapt_step, carry_sensitivity
 from .bank import HYPOTHESIS_BLOCKS, HypothesisBank, HypothesisConfig
 from .bmpc import BMPC, MPCConfig, QPResult
-from .models.base import Belief, LatentModel, Predictive, gauss_logpdf, predict, update
+from .models.base import Belief, LatentModel, Predictive, fast_init, gauss_logpdf, predict, update
 from .records import Timing
 from .scenario import Scenario
 from .surprise import SurpriseMonitor, SurpriseStats
@@ -91,6 +91,7 @@ BUILTIN_CONTROLLERS: tuple[ControllerSpec, ...] = (
 )
 
 
+@fast_init
 @dataclass(frozen=True)
 class ControlOutput:
     """What one controller step produced (the controller part of a step record)."""

@@ -14,9 +14,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .models.base import gauss_logpdf
+from .models.base import fast_init, gauss_logpdf
 
 
+@fast_init
 @dataclass(frozen=True)
 class SurpriseStats:
     raw: float        # S_t

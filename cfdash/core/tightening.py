@@ -67,6 +67,19 @@ def propagate_cov(Sigma0: np.ndarray, As: list[np.ndarray], Qs: list[np.ndarray]
     return out
 
 
+def _propagate_ti(Sigma0: np.ndarray, A: np.ndarray, Q: np.ndarray, N: int) -> np.ndarray:
+    """np.array(propagate_cov(Sigma0, [A] * N, [Q] * N)), written into one array (the same products)."""
+    P = np.empty((N,) + Sigma0.shape)
+    AT = A.T
+    S = Sigma0
+    for k in range(N):
+        Pk = P[k]
+        np.dot(np.dot(A, S), AT, out=Pk)
+        np.add(Pk, Q, out=Pk)
+        S = Pk
+    return P
+
+
 def plan_variances(model: LatentModel, cov0: np.ndarray, trans: list, decs: list, zs: np.ndarray,
                    us: np.ndarray) -> np.ndarray:
     """Physical marginal variances (N, nx) along the plan: diag(D_k Sigma_k D_k^T + Rx_k), with
@@ -74,8 +87,22 @@ def plan_variances(model: LatentModel, cov0: np.ndarray, trans: list, decs: list
     (N tuples (A_k, B_k, c_k)) and the model's process covariance at (zs[k], us[k])."""
     N = len(trans)
     if model.time_invariant:
+        A = trans[0][0]
         Q = model.process_cov(zs[0], float(us[0]))
-        covs = propagate_cov(cov0, [trans[0][0]] * N, [Q] * N)
+        if model.memo_covariances and model.constant_decoder:
+            # a function of (A, Q, cov0, D, Rx) only: memoised on those numbers (see LatentModel)
+            D, _, Rx = decs[0]
+            key = (b"v", N, A.tobytes(), Q.tobytes(), cov0.tobytes(), D.tobytes(), Rx.tobytes())
+            memo = model.__dict__.setdefault("_pv_memo", {})
+            pv = memo.get(key)
+            if pv is None:
+                pv = np.einsum("ij,kjl,il->ki", D, _propagate_ti(cov0, A, Q, N), D) + np.diag(Rx)
+                pv.flags.writeable = False
+                if len(memo) > 16:
+                    memo.clear()
+                memo[key] = pv
+            return pv
+        covs = propagate_cov(cov0, [A] * N, [Q] * N)
     else:
         at = getattr(trans, "at", None)
         qvar = getattr(trans, "qvar", None)

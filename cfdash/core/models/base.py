@@ -15,16 +15,35 @@ from __future__ import annotations
 
 import math
 from abc import ABC, abstractmethod
-from dataclasses import dataclass
+from dataclasses import MISSING, dataclass, fields
 from typing import TypeVar
 
 import numpy as np
 
 AdaptConfigLike = TypeVar("AdaptConfigLike")
+_T = TypeVar("_T")
+
+
+def fast_init(cls: type[_T]) -> type[_T]:
+    """Give a frozen dataclass an __init__ that fills the instance dict directly (the generated one
+    goes through object.__setattr__ per field, about 2.5x slower; these are built several times per
+    step). Same signature and defaults (plain defaults only), still frozen, same eq/repr/hash."""
+    fs = fields(cls)
+    if any(f.default_factory is not MISSING or not f.init for f in fs) or hasattr(cls, "__post_init__"):
+        raise TypeError(f"fast_init: {cls.__name__} needs plain fields")
+    args = ", ".join(f.name if f.default is MISSING else f"{f.name}=__dflt_{f.name}" for f in fs)
+    body = "".join(f"    __d[{f.name!r}] = {f.name}\n" for f in fs)
+    ns: dict = {f"__dflt_{f.name}": f.default for f in fs if f.default is not MISSING}
+    exec(f"def __init__(self, {args}):\n    __d = self.__dict__\n{body}", ns)
+    init = ns["__init__"]
+    init.__qualname__ = f"{cls.__qualname__}.__init__"
+    cls.__init__ = init  # type: ignore[misc]
+    return cls
 
 LOG2PI = float(np.log(2.0 * np.pi))
 
 
+@fast_init
 @dataclass(frozen=True)
 class Belief:
     """Gaussian belief over the latent state: mean (nz,), cov (nz, nz)."""
@@ -33,6 +52,7 @@ class Belief:
     cov: np.ndarray
 
 
+@fast_init
 @dataclass(frozen=True)
 class Predictive:
     """One-step predictive: latent prior (z_mean, z_cov) and observation density N(o_mean, o_cov)."""
@@ -44,6 +64,7 @@ class Predictive:
     C: np.ndarray  # observation Jacobian at z_mean
 
 
+@fast_init
 @dataclass(frozen=True)
 class GradInfo:
     """log p(o | z_prev, u_prev) with its gradient (p,) and the Jacobian (ny, p) of the predicted
@@ -75,6 +96,8 @@ class LatentModel(ABC):
         time_invariant    the transition's linearisation (A, B, c) and Q are the same everywhere, so
                           `transitions_along` may return one tuple N times (the linear family)
         constant_decoder  the decoder (D, e, Rx) does not depend on z
+        memo_covariances  A, Q, C and R do not depend on the state, so covariances may be memoised on
+                          their values (a fixed model's filter reaches a fixed point: every step a hit)
         has_sensitivities / has_structure   true when the model implements `sensitivities` /
                           `structural_matrices` (the recursive gradient / the structural bank)
     """
@@ -86,6 +109,9 @@ class LatentModel(ABC):
     adaptive: bool = False
     time_invariant: bool = False
     constant_decoder: bool = False
+    # the filter's covariance recursion depends on the model's matrices and the covariance only (a
+    # linear model): the filter and the tightening may memoise it on those numbers (read-only results)
+    memo_covariances: bool = False
 
     @property
     def has_sensitivities(self) -> bool:
@@ -212,10 +238,39 @@ def gauss_logpdf(e: np.ndarray, S: np.ndarray) -> tuple[float, np.ndarray, float
     return -0.5 * (maha + logdet + len(e) * LOG2PI), Sinv_e, maha
 
 
+def _memo(model: LatentModel) -> dict:
+    d = model.__dict__.get("_cov_memo")
+    if d is None:
+        d = model.__dict__["_cov_memo"] = {}
+    elif len(d) > 16:
+        d.clear()
+    return d
+
+
+def _frozen(*arrs: np.ndarray) -> tuple:
+    for a in arrs:
+        a.setflags(write=False)
+    return arrs
+
+
 def predict(model: LatentModel, b: Belief, u: float, t: int) -> Predictive:
     """EKF time update and observation predictive: z' = f(z,u), P' = A P A^T + Q, S = C P' C^T + R."""
     A, B, c = model.transition(b.mean, u, t)
     zm = _dot(A, b.mean) + B[:, 0] * u + c
+    if model.memo_covariances:
+        # the same arithmetic as below, on the same numbers, done once per distinct (A, Q, C, R, P)
+        Q = model.process_cov(b.mean, u)
+        C, d = model.observation(zm, t + 1)
+        R = model.obs_cov()
+        key = (b"p", A.tobytes(), Q.tobytes(), C.tobytes(), R.tobytes(), b.cov.tobytes())
+        memo = _memo(model)
+        hit = memo.get(key)
+        if hit is None:
+            P = _dot(_dot(A, b.cov), A.T) + Q
+            P = 0.5 * (P + P.T)
+            S = _dot(_dot(C, P), C.T) + R
+            hit = memo[key] = _frozen(P, 0.5 * (S + S.T))
+        return Predictive(zm, hit[0], _dot(C, zm) + d, hit[1], C)
     P = _dot(_dot(A, b.cov), A.T) + model.process_cov(b.mean, u)
     P = 0.5 * (P + P.T)
     C, d = model.observation(zm, t + 1)
@@ -227,6 +282,17 @@ def predict(model: LatentModel, b: Belief, u: float, t: int) -> Predictive:
 def update(model: LatentModel, pred: Predictive, y: np.ndarray) -> Belief:
     """EKF measurement update (Joseph form)."""
     C, P, S = pred.C, pred.z_cov, pred.o_cov
+    if model.memo_covariances:
+        R = model.obs_cov()
+        key = (b"u", C.tobytes(), P.tobytes(), S.tobytes(), R.tobytes())
+        memo = _memo(model)
+        hit = memo.get(key)
+        if hit is None:
+            K = _dot(inv_sym(S), _dot(C, P)).T
+            IKC = _eye(len(P)) - _dot(K, C)
+            Pn = _dot(_dot(IKC, P), IKC.T) + _dot(_dot(K, R), K.T)
+            hit = memo[key] = _frozen(K, 0.5 * (Pn + Pn.T))
+        return Belief(pred.z_mean + _dot(hit[0], y - pred.o_mean), hit[1])
     K = _dot(inv_sym(S), _dot(C, P)).T
     m = pred.z_mean + _dot(K, y - pred.o_mean)
     IKC = _eye(len(m)) - _dot(K, C)

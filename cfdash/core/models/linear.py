@@ -25,6 +25,7 @@ class LinearModel(LatentModel):
     adaptive = True
     time_invariant = True
     constant_decoder = True
+    memo_covariances = True
 
     def __init__(self, A: np.ndarray, B: np.ndarray, C: np.ndarray, Q: np.ndarray, R: np.ndarray):
         self.A, self.B, self.C = A.astype(float).copy(), B.astype(float).copy(), C.astype(float).copy()
