@@ -34,7 +34,7 @@ from cfdash.core.records import RunSpec
 from cfdash.core.scenario import A1, A2, ScenarioError, parse_shift
 
 from .errors import ConflictError, RunLimitError, StorageError, UnknownRun, storage_error
-from .guard import Guard
+from .guard import Guard, RedactToken
 from .limits import SHUTDOWN_JOIN_S
 from .manager import RunManager
 from .routes import controllers, health, runs, scenarios, tables
@@ -44,6 +44,7 @@ from .worker import Cycle
 
 log = logging.getLogger("cfdash.server")
 
+REDACT = RedactToken()
 PANEL_HOST = "127.0.0.1"   # the Viser panel never listens elsewhere (see lifespan)
 
 FALLBACK_PAGE = """<!doctype html><html><head><meta charset="utf-8"><title>cfdash</title></head>
@@ -171,6 +172,23 @@ def _killpg(p: subprocess.Popen, sig: int) -> None:
         pass
 
 
+def _declare_token(app: FastAPI) -> None:
+    """The OpenAPI schema says that every operation but GET /health needs the bearer token."""
+    base = app.openapi
+
+    def openapi() -> dict:
+        if app.openapi_schema is None:
+            schema = base()
+            schema.setdefault("components", {})["securitySchemes"] = {
+                "bearer": {"type": "http", "scheme": "bearer", "description": "CFDASH_TOKEN"}}
+            schema["security"] = [{"bearer": []}]
+            schema["paths"]["/health"]["get"]["security"] = []
+            app.openapi_schema = schema
+        return app.openapi_schema
+
+    app.openapi = openapi  # type: ignore[method-assign]
+
+
 def create_app(settings: Settings | None = None) -> FastAPI:
     """The service. `settings` default: `Settings.from_env(demo=False)` (tests and embedding)."""
     settings = settings or Settings.from_env(demo=False)
@@ -179,6 +197,8 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     async def lifespan(app: FastAPI):
         manager = RunManager(settings.data_dir, max_runs=settings.max_runs, record=settings.record,
                              rerun_grpc_port=settings.rerun_grpc_port)
+        for name in ("uvicorn.access", "uvicorn.error"):   # a ?token= never reaches a log
+            logging.getLogger(name).addFilter(REDACT)
         app.state.manager = manager
         app.state.shutting_down = asyncio.Event()   # set at the stop signal (server.cli): streams end
         app.state.panel_port = None
@@ -203,7 +223,8 @@ def create_app(settings: Settings | None = None) -> FastAPI:
                     try:
                         # loopback whatever --host is: viser has no authentication and its websocket
                         # takes every command (reach it remotely through an SSH tunnel)
-                        panel = panel_mod.start_panel(manager, PANEL_HOST, settings.panel_port, settings.base_url)
+                        panel = panel_mod.start_panel(manager, PANEL_HOST, settings.panel_port, settings.base_url,
+                                                    token=settings.token)
                         port = getattr(panel, "port", None)
                         get_port = getattr(getattr(panel, "server", None), "get_port", None)
                         app.state.panel_port = port if isinstance(port, int) else (
@@ -232,6 +253,8 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.state.settings = settings
     install_error_handlers(app)
     app.add_middleware(Guard, settings=settings)
+    if settings.token:
+        _declare_token(app)
     for r in (health.router, scenarios.router, controllers.router, runs.router, tables.router):
         app.include_router(r)
 

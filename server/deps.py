@@ -1,8 +1,8 @@
-"""Dependencies as named `Annotated` aliases: the manager, the settings, the bearer-token check."""
+"""Dependencies as named `Annotated` aliases: the manager, the settings, an existing run's id.
+(The token is checked before any route, by `server.guard.Guard`.)"""
 
 from __future__ import annotations
 
-import hmac
 from typing import Annotated
 
 from fastapi import Depends, HTTPException, Request
@@ -23,18 +23,6 @@ def get_settings(request: Request) -> Settings:
     return request.app.state.settings
 
 
-def require_token(request: Request) -> None:
-    """With a token configured, a mutating request needs `Authorization: Bearer <token>`."""
-    token = request.app.state.settings.token
-    if not token:
-        return
-    got = request.headers.get("authorization", "")
-    scheme, _, value = got.partition(" ")
-    if scheme.lower() != "bearer" or not hmac.compare_digest(value.strip().encode(), token.encode()):
-        raise HTTPException(401, "authorization: a mutating request needs 'Authorization: Bearer <token>'",
-                            headers={"WWW-Authenticate": "Bearer"})
-
-
 def existing_run(run_id: str, manager: Annotated[RunManager, Depends(get_manager)]) -> str:
     try:
         manager.get(run_id)
@@ -45,5 +33,4 @@ def existing_run(run_id: str, manager: Annotated[RunManager, Depends(get_manager
 
 ManagerDep = Annotated[RunManager, Depends(get_manager)]
 SettingsDep = Annotated[Settings, Depends(get_settings)]
-AuthDep = Annotated[None, Depends(require_token)]
 RunIdDep = Annotated[str, Depends(existing_run)]

@@ -152,11 +152,13 @@ class _Feed:
 class Panel:
     """The viser server, its GUI handles and the updater thread. Create with `start_panel`."""
 
-    def __init__(self, manager: Any, host: str = "127.0.0.1", port: int = 8080, api_base_url: str = ""):
+    def __init__(self, manager: Any, host: str = "127.0.0.1", port: int = 8080, api_base_url: str = "",
+                 token: str | None = None):
         import viser
 
         self.manager = manager
         self.api_base_url = api_base_url.rstrip("/")
+        self.token = token      # the service's: its links carry it (the panel itself is loopback-only)
         self.server = viser.ViserServer(host=host, port=port, verbose=False)
         self.port = int(self.server.get_port())
         if self.port != port:
@@ -607,7 +609,8 @@ class Panel:
         if f.events:
             head += "  \n" + "  \n".join(list(f.events)[-3:])
         if self.api_base_url:
-            head += f"  \n[recording.rrd]({self.api_base_url}/runs/{f.run_id}/recording.rrd) · [control page]({self.api_base_url}/)"
+            rrd, page = api_links(self.api_base_url, f.run_id, self.token)
+            head += f"  \n[recording.rrd]({rrd}) · [control page]({page})"
         self.h_status.content = head
 
     # ------------------------------------------------------------------ lifecycle
@@ -651,7 +654,17 @@ def viser_icon(name: str) -> Any:
     return getattr(viser.Icon, name, None)
 
 
-def start_panel(manager: Any, host: str = "127.0.0.1", panel_port: int = 8080, api_base_url: str = "") -> Panel:
+def api_links(base: str, run_id: str, token: str | None) -> tuple[str, str]:
+    """The run's recording and the control page, with the token when the service has one (opening
+    the page with it sets the page's cookie)."""
+    from urllib.parse import quote
+
+    q = f"?token={quote(token, safe='')}" if token else ""
+    return f"{base}/runs/{run_id}/recording.rrd{q}", f"{base}/{q}"
+
+
+def start_panel(manager: Any, host: str = "127.0.0.1", panel_port: int = 8080, api_base_url: str = "",
+                token: str | None = None) -> Panel:
     """Start the viser panel on host:panel_port (viser moves to the next free port if busy: read
     `.port`). Returns the Panel; call `.stop()` to close it."""
-    return Panel(manager, host, panel_port, api_base_url)
+    return Panel(manager, host, panel_port, api_base_url, token)

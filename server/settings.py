@@ -1,18 +1,22 @@
 """Service settings: one frozen dataclass, from the command line and the environment.
 
-Environment: CFDASH_TOKEN (bearer token for mutating requests), CFDASH_DATA_DIR, CFDASH_MAX_RUNS,
-CFDASH_STATIC_DIR (where index.html lives; found automatically otherwise).
+Environment: CFDASH_TOKEN (the token every route but /health then needs), CFDASH_DATA_DIR,
+CFDASH_MAX_RUNS, CFDASH_STATIC_DIR (where index.html lives; found automatically otherwise),
+CFDASH_ALLOWED_HOSTS (comma-separated names a request's Host may give besides the loopback ones).
 """
 
 from __future__ import annotations
 
 import ipaddress
 import os
+import re
 from dataclasses import dataclass, field
 
 from .limits import DEFAULT_MAX_RUNS
 
 LOOPBACK_NAMES = {"localhost", "localhost.localdomain", "ip6-localhost"}
+# RFC 6265 cookie-octets: printable ASCII but space, DQUOTE, comma, semicolon and backslash
+COOKIE_SAFE = re.compile(r"[\x21\x23-\x2b\x2d-\x3a\x3c-\x5b\x5d-\x7e]+")
 
 
 def is_loopback(host: str) -> bool:
@@ -50,8 +54,9 @@ class Settings:
             raise ValueError(f"max_runs: must be >= 1, got {self.max_runs}")
         if self.demo_rate_hz <= 0:
             raise ValueError(f"demo_rate_hz: must be > 0, got {self.demo_rate_hz}")
-        if self.token is not None and not self.token:
-            raise ValueError("token: must not be empty")
+        if self.token is not None and not COOKIE_SAFE.fullmatch(self.token):
+            raise ValueError("token: must be one or more printable ASCII characters without spaces or any of "
+                             "\" , ; \\ (it goes in a header and a cookie as it is)")
         if self.rerun_web_port is not None and self.rerun_grpc_port is None:
             raise ValueError("rerun_web_port: needs rerun_grpc_port (the viewer shows the runs' live gRPC streams)")
         if not is_loopback(self.host) and not self.token:
@@ -73,6 +78,20 @@ class Settings:
                 raise ValueError(f"CFDASH_MAX_RUNS: must be an integer, got {env['CFDASH_MAX_RUNS']!r}") from None
         kw.update({k: v for k, v in over.items() if v is not None or k in ("panel_port",)})
         return cls(**kw)
+
+    def allowed_host_names(self) -> frozenset[str] | None:
+        """The names a request's Host header may give (DNS rebinding), None for any: bound to a
+        wildcard address (0.0.0.0, ::) with no CFDASH_ALLOWED_HOSTS, where the token guards it."""
+        extra = {h.strip().lower() for h in os.environ.get("CFDASH_ALLOWED_HOSTS", "").split(",") if h.strip()}
+        if self.host in ("0.0.0.0", "::", "") and not extra:
+            return None
+        names = {"127.0.0.1", "localhost", "::1", self.host.strip("[]").lower(), *extra}
+        if self.public_url:
+            from urllib.parse import urlsplit
+
+            if urlsplit(self.public_url).hostname:
+                names.add(urlsplit(self.public_url).hostname.lower())
+        return frozenset(names)
 
     @property
     def base_url(self) -> str:

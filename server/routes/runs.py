@@ -19,7 +19,7 @@ from fastapi.sse import EventSourceResponse, format_sse_event
 from cfdash.telemetry.store import encode
 
 from ..commands import Command, InjectShift, Pause, Resume, Stop
-from ..deps import AuthDep, ManagerDep, RunIdDep
+from ..deps import ManagerDep, RunIdDep
 from ..errors import RunLimitError, storage_error
 from ..limits import (
     MAX_LAST_EVENT_ID,
@@ -41,7 +41,7 @@ ERRORS: dict[int | str, dict[str, Any]] = {404: {"model": ErrorOut}, 409: {"mode
 
 @router.post("/runs", status_code=201, response_model=RunPublic,
              responses={**ERRORS, 401: {"model": ErrorOut}, 429: {"model": ErrorOut}})
-def create_run(body: RunCreate, manager: ManagerDep, _auth: AuthDep,
+def create_run(body: RunCreate, manager: ManagerDep,
                lockstep_with: Annotated[str | None, Query(max_length=MAX_LOCKSTEP_NAME, description=(
                    "also start a baseline run of this controller, stepped in lockstep"))] = None) -> dict:
     """Start a run. `steps` omitted: the scenario's length; `steps: null`: until stopped."""
@@ -63,7 +63,7 @@ def get_run(run_id: RunIdDep, manager: ManagerDep) -> dict:
 
 @router.post("/runs/{run_id}/shifts", status_code=202, response_model=ShiftAccepted,
              responses={**ERRORS, 401: {"model": ErrorOut}})
-def inject_shift(run_id: RunIdDep, body: ShiftCreate, manager: ManagerDep, _auth: AuthDep) -> dict:
+def inject_shift(run_id: RunIdDep, body: ShiftCreate, manager: ManagerDep) -> dict:
     """Inject a shift (SPEC section 2, `at` optional: the next step). Returns the step it applies at."""
     return manager.command(run_id, InjectShift(body.to_shift()))
 
@@ -74,19 +74,19 @@ def _command(run_id: str, manager, cmd: Command) -> dict:
 
 
 @router.post("/runs/{run_id}/pause", response_model=CommandDone, responses={**ERRORS, 401: {"model": ErrorOut}})
-def pause_run(run_id: RunIdDep, manager: ManagerDep, _auth: AuthDep) -> dict:
+def pause_run(run_id: RunIdDep, manager: ManagerDep) -> dict:
     """Pause a running run (409 otherwise)."""
     return _command(run_id, manager, Pause())
 
 
 @router.post("/runs/{run_id}/resume", response_model=CommandDone, responses={**ERRORS, 401: {"model": ErrorOut}})
-def resume_run(run_id: RunIdDep, manager: ManagerDep, _auth: AuthDep) -> dict:
+def resume_run(run_id: RunIdDep, manager: ManagerDep) -> dict:
     """Resume a paused run (409 otherwise)."""
     return _command(run_id, manager, Resume())
 
 
 @router.post("/runs/{run_id}/stop", response_model=CommandDone, responses={**ERRORS, 401: {"model": ErrorOut}})
-def stop_run(run_id: RunIdDep, manager: ManagerDep, _auth: AuthDep) -> dict:
+def stop_run(run_id: RunIdDep, manager: ManagerDep) -> dict:
     """Stop a running or paused run; returns once its telemetry and recording are closed."""
     return _command(run_id, manager, Stop())
 

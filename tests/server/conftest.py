@@ -21,7 +21,7 @@ def make_client(tmp_path: Path):
     def make(**over) -> TestClient:
         kw = {"data_dir": str(tmp_path / f"data{len(opened)}"), "demo": False, "panel_port": None}
         kw.update(over)
-        c = TestClient(create_app(Settings(**kw)))
+        c = TestClient(create_app(Settings(**kw)), base_url="http://127.0.0.1")   # a Host the service answers
         c.__enter__()
         opened.append(c)
         return c

@@ -359,3 +359,55 @@ def test_the_schema_lists_the_names_and_the_shapes(client):
     assert run["controller"]["enum"] == registry.controller_names()
     assert set(comp["ShiftCreate"]["properties"]["target"]["enum"]) == {"A", "B", "C"}
     assert comp["PlantSpec"]["properties"]["B"]["items"]["maxItems"] == 1
+
+
+TOKEN = "s3cret-test-token"
+
+
+def test_with_a_token_every_route_but_health_needs_it_and_it_comes_first(make_client):
+    """Item 13: with a token set, reads (runs, telemetry, stream, recording, schema, page) need it
+    too, and it is checked before anything else: an unknown run or bad JSON is a 401, not a
+    404/422. It can come as a bearer header, as the cookie set by opening /?token=..., or as a
+    ?token= on a GET (the panel's links)."""
+    c = make_client(token=TOKEN)
+    auth = {"Authorization": f"Bearer {TOKEN}"}
+    assert c.get("/health").status_code == 200
+    for path in ("/runs", "/runs/nope", "/runs/nope/telemetry", "/runs/nope/stream", "/runs/nope/recording.rrd",
+                 "/scenarios", "/controllers", "/openapi.json", "/docs", "/"):
+        r = c.get(path)
+        assert r.status_code == 401, (path, r.status_code)
+    assert c.post("/runs", content=b'{"scenario":', headers={"content-type": "application/json"}).status_code == 401
+    assert c.get("/runs/nope", headers={"Authorization": "Bearer wrong-token"}).status_code == 401
+    assert c.get("/runs/nope", headers=auth).status_code == 404
+    assert c.get("/runs", headers=auth).json() == []
+    assert c.get("/runs", params={"token": TOKEN}).status_code == 200
+    assert "form" in c.get("/", headers={"accept": "text/html"}).text       # says how to get in
+    r = c.get("/", params={"token": TOKEN}, follow_redirects=False)
+    assert r.status_code == 303 and r.headers["location"] == "/"
+    cookie = r.headers["set-cookie"]
+    assert "HttpOnly" in cookie and "SameSite=strict" in cookie.replace("Strict", "strict")
+    c.cookies.set("cfdash_token", TOKEN)
+    assert c.get("/").status_code == 200 and c.get("/runs").status_code == 200
+    rid = c.post("/runs", json={"scenario": "nominal", "controller": "nominal", "steps": 20}).json()["id"]
+    wait_for(lambda: c.get(f"/runs/{rid}").json()["state"] == "finished")
+    c.cookies.clear()
+    assert c.get(f"/runs/{rid}/telemetry").status_code == 401
+
+
+def test_host_header_must_name_this_service_on_loopback(make_client):
+    """Item 13 (DNS rebinding): bound to loopback, a request whose Host is another name is refused."""
+    c = make_client()
+    for host in ("127.0.0.1:8000", "localhost:8000", "[::1]:8000", "localhost"):
+        assert c.get("/health", headers={"host": host}).status_code == 200, host
+    r = c.get("/runs", headers={"host": "evil.example:8000"})
+    assert r.status_code == 400 and r.json()["field"] == "host", r.text
+
+
+@pytest.mark.parametrize("token", [" ", "a b", "tøken", "tab\there", "semi;colon"])
+def test_a_token_that_cannot_be_sent_is_refused_at_startup(token):
+    """Item 13: a token of spaces, with whitespace, non-ASCII or a character a header or cookie
+    cannot carry as it is, is refused when the service starts (before: accepted)."""
+    from server.settings import Settings
+
+    with pytest.raises(ValueError, match="token"):
+        Settings(token=token)

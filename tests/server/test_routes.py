@@ -202,17 +202,18 @@ def test_limit_of_concurrent_runs_is_a_clear_429(make_client):
     assert _state(c, b) == "running"
 
 
-def test_token_guards_mutating_requests(make_client):
-    c = make_client(token="s3cret")
+def test_token_guards_every_request(make_client):
+    c = make_client(token="s3cret-token")
     body = {"scenario": "abrupt", "steps": 30}
     assert c.post("/runs", json=body).status_code == 401
     assert c.post("/runs", json=body, headers={"Authorization": "Bearer wrong"}).status_code == 401
-    r = c.post("/runs", json=body, headers={"Authorization": "Bearer s3cret"})
+    r = c.post("/runs", json=body, headers={"Authorization": "Bearer s3cret-token"})
     assert r.status_code == 201
     rid = r.json()["id"]
-    assert c.get(f"/runs/{rid}").status_code == 200                      # reads stay open
+    assert c.get(f"/runs/{rid}").status_code == 401                      # reads need it too
+    assert c.get(f"/runs/{rid}", headers={"Authorization": "Bearer s3cret-token"}).status_code == 200
     assert c.post(f"/runs/{rid}/stop").status_code == 401
-    assert c.get("/health").json()["auth"] is True
+    assert c.get("/health").json()["auth"] is True                        # the one open route
 
 
 def test_non_loopback_bind_without_token_is_refused():
@@ -426,7 +427,7 @@ def test_missing_page_and_failing_panel_do_not_stop_the_service(tmp_path, monkey
     import server
     monkeypatch.setattr(server, "panel", fake, raising=False)
     app = create_app(Settings(data_dir=str(tmp_path / "d"), demo=True, panel_port=free_port_()))
-    with TestClient(app) as c:
+    with TestClient(app, base_url="http://127.0.0.1") as c:
         h = c.get("/health").json()
         assert h["status"] == "ok" and h["panel_port"] is None and h["workers_alive"] == 1   # demo runs
         page = c.get("/")
