@@ -20,13 +20,12 @@ from cfdash.telemetry.store import encode
 
 from ..commands import Command, InjectShift, Pause, Resume, Stop
 from ..deps import ManagerDep, RunIdDep
-from ..errors import RunLimitError, storage_error
+from ..errors import storage_error
 from ..limits import (
     MAX_LAST_EVENT_ID,
     MAX_LOCKSTEP_NAME,
     MAX_PAGE,
     MAX_STEP_INDEX,
-    MAX_SUBSCRIBERS,
     MAX_TELEMETRY_LIMIT,
     SSE_QUEUE,
 )
@@ -128,40 +127,53 @@ async def stream(run_id: RunIdDep, manager: ManagerDep, request: Request,
     replays the stored records from that step before the live ones.
 
     The events are produced by our own generator inside FastAPI's `EventSourceResponse` (not a
-    `yield` endpoint): that keeps subscription, keep-alive and teardown in one place, and a client
-    that goes away mid-stream only ends the generator (its `finally` unsubscribes).
+    `yield` endpoint). The subscription is taken here, before the 200 goes out, so that the limit
+    of streams per run is a 429 and never a 200 carrying an error; the generator's `finally` (or,
+    if the response never starts, the subscription's finaliser) gives it back.
     """
     if since is None and last_event_id is not None and re.fullmatch(r"[0-9]{1,18}", last_event_id.strip()):
         since = int(last_event_id.strip()) + 1
     if since is not None:   # a storage fault is answered (503) before the 200 goes out
         await asyncio.to_thread(manager.telemetry_json, run_id, since, 1)
-    if manager.subscriber_count(run_id) >= MAX_SUBSCRIBERS:   # refuse before the 200 goes out
-        raise RunLimitError(f"run {run_id} already has {MAX_SUBSCRIBERS} open streams; close one")
+    sub = _Subscription(asyncio.get_running_loop())
+    sub.unsubscribe = manager.subscribe(run_id, sub.on_event)   # RunLimitError (429) at the limit
     stopping = getattr(request.app.state, "shutting_down", None) or asyncio.Event()
-    return EventSourceResponse(_events(manager, run_id, since, stopping),
+    return EventSourceResponse(_events(manager, run_id, since, stopping, sub),
                                headers={"Cache-Control": "no-cache", "X-Accel-Buffering": "no"})
 
 
-async def _events(manager, run_id: str, since: int | None, stopping: asyncio.Event) -> AsyncIterator[bytes]:
-    loop = asyncio.get_running_loop()
-    q: asyncio.Queue = asyncio.Queue(maxsize=SSE_QUEUE)
+class _Subscription:
+    """One stream's subscription: its queue, fed from the run's worker thread, and its release
+    (idempotent; also when it is collected without its response ever having started)."""
 
-    def put(item: tuple) -> None:
-        if q.full():
-            q.get_nowait()
-        q.put_nowait(item)
+    def __init__(self, loop: asyncio.AbstractEventLoop):
+        self.loop = loop
+        self.q: asyncio.Queue = asyncio.Queue(maxsize=SSE_QUEUE)
+        self.unsubscribe: Any = None
 
-    def on_event(event: str, data: Any) -> None:   # worker thread: cheap, hands over to the event loop
-        loop.call_soon_threadsafe(put, (event, data))
+    def _put(self, item: tuple) -> None:
+        if self.q.full():
+            self.q.get_nowait()
+        self.q.put_nowait(item)
 
-    try:
-        unsubscribe = manager.subscribe(run_id, on_event)
-    except KeyError:   # the run was dropped from the history between the check and now
-        yield _sse("state", encode({"id": run_id, "state": "unknown"}))
-        return
-    except RunLimitError as e:   # raced past the check above
-        yield _sse("error", encode({"id": run_id, "error": str(e)}))
-        return
+    def on_event(self, event: str, data: Any) -> None:   # worker thread: cheap, hands over to the loop
+        try:
+            self.loop.call_soon_threadsafe(self._put, (event, data))
+        except RuntimeError:   # the loop is closed (shutdown): nobody is listening any more
+            self.close()
+
+    def close(self) -> None:
+        unsub, self.unsubscribe = self.unsubscribe, None
+        if unsub is not None:
+            unsub()
+
+    def __del__(self) -> None:
+        self.close()
+
+
+async def _events(manager, run_id: str, since: int | None, stopping: asyncio.Event,
+                  sub: _Subscription) -> AsyncIterator[bytes]:
+    q = sub.q
     try:
         info = manager.get(run_id)
         yield _sse("state", encode({"id": run_id, "state": info["state"], "t": info["t"], "error": info["error"]}))
@@ -209,7 +221,7 @@ async def _events(manager, run_id: str, since: int | None, stopping: asyncio.Eve
                 if event == "state" and data.get("state") in FINAL:
                     return
     finally:
-        unsubscribe()
+        sub.close()
 
 
 @router.get("/runs/{run_id}/recording.rrd", responses={

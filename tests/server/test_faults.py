@@ -411,3 +411,14 @@ def test_a_token_that_cannot_be_sent_is_refused_at_startup(token):
 
     with pytest.raises(ValueError, match="token"):
         Settings(token=token)
+
+
+def test_the_panels_links_carry_the_token():
+    """Item 13: the panel (loopback-only, no authentication of its own) links the run's recording and
+    the control page with the service's token; without one, plain links."""
+    from server.panel import api_links
+
+    assert api_links("http://127.0.0.1:8000", "abc", None) == ("http://127.0.0.1:8000/runs/abc/recording.rrd",
+                                                               "http://127.0.0.1:8000/")
+    rrd, page = api_links("http://h:1", "abc", "t+k/=")
+    assert rrd == "http://h:1/runs/abc/recording.rrd?token=t%2Bk%2F%3D" and page == "http://h:1/?token=t%2Bk%2F%3D"

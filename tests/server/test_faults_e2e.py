@@ -257,3 +257,51 @@ def test_stop_signals_hold_over_several_tries(tmp_path):
     for i, sig in enumerate([signal.SIGINT, signal.SIGTERM] * 3):
         took, log, rc, _ = _signal_once(tmp_path, sig, f"try{i}")
         assert took is not None and took < 10 and rc == 0 and "Traceback" not in log, (i, took, log[-2000:])
+
+
+def test_concurrent_streams_beyond_the_limit_get_429_never_a_200_with_an_error(tmp_path):
+    """Item 13: 70 streams opened at once on one run: exactly limits.MAX_SUBSCRIBERS get a 200 with
+    the stream, the others a 429 (before: some got a 200 carrying an error event); once they are
+    closed, as many can be opened again."""
+    import threading
+
+    import httpx
+
+    from server import limits
+
+    srv = start_server(tmp_path / "data", "--no-demo")
+    try:
+        c = srv.client()
+        rid = c.post("/runs", json={"scenario": "abrupt", "steps": None, "rate_hz": 50}).json()["id"]
+        for _round in range(2):
+            results: list[tuple[int, str]] = []
+            go, done = threading.Barrier(70), threading.Event()
+
+            def one():
+                with httpx.Client(base_url=srv.base, timeout=30) as cl:
+                    go.wait()
+                    with cl.stream("GET", f"/runs/{rid}/stream") as r:
+                        first = ""
+                        lines = r.iter_lines()   # kept: a dropped iterator closes the connection
+                        if r.status_code == 200:
+                            for line in lines:
+                                if line.startswith("event:"):
+                                    first = line
+                                    break
+                        results.append((r.status_code, first))
+                        done.wait(30)
+                        del lines
+
+            ts = [threading.Thread(target=one, daemon=True) for _ in range(70)]
+            for t in ts:
+                t.start()
+            wait_for(lambda: len(results) == 70, timeout=60)
+            codes = sorted(code for code, _ in results)
+            assert codes.count(200) == limits.MAX_SUBSCRIBERS and codes.count(429) == 70 - limits.MAX_SUBSCRIBERS, codes
+            assert all(first == "event: state" for code, first in results if code == 200), results
+            done.set()
+            for t in ts:
+                t.join(30)
+        _no_500(srv)
+    finally:
+        _stops_cleanly(srv)
