@@ -277,7 +277,7 @@ def test_concurrent_streams_beyond_the_limit_get_429_never_a_200_with_an_error(t
             results: list[tuple[int, str]] = []
             go, done = threading.Barrier(70), threading.Event()
 
-            def one():
+            def one(go=go, done=done, results=results):
                 with httpx.Client(base_url=srv.base, timeout=30) as cl:
                     go.wait()
                     with cl.stream("GET", f"/runs/{rid}/stream") as r:
@@ -295,7 +295,7 @@ def test_concurrent_streams_beyond_the_limit_get_429_never_a_200_with_an_error(t
             ts = [threading.Thread(target=one, daemon=True) for _ in range(70)]
             for t in ts:
                 t.start()
-            wait_for(lambda: len(results) == 70, timeout=60)
+            wait_for(lambda results=results: len(results) == 70, timeout=60)
             codes = sorted(code for code, _ in results)
             assert codes.count(200) == limits.MAX_SUBSCRIBERS and codes.count(429) == 70 - limits.MAX_SUBSCRIBERS, codes
             assert all(first == "event: state" for code, first in results if code == 200), results
