@@ -294,10 +294,17 @@ class Controller:
         else:
             z_nom = np.empty((self.N, m.nz))
             z = b.mean
-            for k in range(self.N):
-                A, B, c = trans[k]
-                z = np.dot(A, z) + B[:, 0] * us[k] + c
-                z_nom[k] = z
+            As = getattr(trans, "A", None)   # the stacked form of an `Along` (the same numbers)
+            if As is not None:
+                Bu, cs = trans.B[:, :, 0] * us[:, None], trans.c
+                for k in range(self.N):
+                    z = np.dot(As[k], z) + Bu[k] + cs[k]
+                    z_nom[k] = z
+            else:
+                for k in range(self.N):
+                    A, B, c = trans[k]
+                    z = np.dot(A, z) + B[:, 0] * us[k] + c
+                    z_nom[k] = z
             decs = m.decoders_along(z_nom)
         if self.spec.tighten is not None:
             pv = plan_variances(m, b.cov, trans, decs, zs, us)

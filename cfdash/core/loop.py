@@ -42,6 +42,7 @@ class ClosedLoop:
         self.t = 0
         self.N = controller.N
         self._x_max = scenario.x_max.tolist()
+        self._u_max = float(scenario.u_max)
         self._r0 = 0                      # the reference r[t] for t in [_r0, _r0 + len(_r)) (computed in blocks)
         self._r = np.empty(0)
 
@@ -72,28 +73,28 @@ class ClosedLoop:
 
     def step(self) -> StepRecord:
         """Advance one step; returns the step record."""
-        sc, t = self.scenario, self.t
+        t = self.t
         y = self.plant.observe()
-        x = self.plant.x.copy()
+        xl = self.plant.x.tolist()
         r_now, ref = self._reference(t)
         out = self.ctrl.step(t, y, ref)
         u = out.u
-        # a diverged (non-finite) state is outside every bound
-        viol = bool(not np.all(np.abs(x) <= sc.x_max) or abs(u) > sc.u_max + 1e-9)
-        self.metrics.add(t=t, x=x, u=u, r=r_now, cfi=out.cfi, drift=out.drift, surprise=out.surprise.raw,
+        # a diverged (non-finite) state is outside every bound (Python floats: the same comparisons)
+        viol = bool(not all(abs(v) <= m for v, m in zip(xl, self._x_max)) or abs(u) > self._u_max + 1e-9)
+        self.metrics.add(t=t, x=xl, u=u, r=r_now, cfi=out.cfi, drift=out.drift, surprise=out.surprise.raw,
                          violation=viol, qp_ok=out.qp_ok, step_us=out.timing.total_us)
         b = out.belief
-        beta1 = out.beta[0]
+        beta1 = out.beta[0].tolist()
         plan = Plan(out.x_plan.tolist(), out.u_plan.tolist(), out.beta.tolist()) if self.plan_in_record else None
         rec = StepRecord(
-            t=t, x=x.tolist(), y=y.tolist(), r=r_now, u=float(u),
+            t=t, x=xl, y=y.tolist(), r=r_now, u=float(u),
             z_mean=b.mean.tolist(), z_cov=b.cov.tolist(), x_hat=out.x_hat.tolist(),
             surprise=float(out.surprise.raw), surprise_norm=float(out.surprise.norm),
             surprise_smoothed=float(out.surprise.smoothed),
             alpha=float(out.alpha), eta=float(out.eta), cfi=float(out.cfi), drift=float(out.drift),
             delta_norm=float(out.delta_norm), hypothesis=out.hypothesis, hypothesis_scores=out.hypothesis_scores,
-            beta=beta1.tolist(),
-            bounds=Bounds(self._x_max, float(sc.u_max), (sc.x_max - beta1).tolist()),
+            beta=beta1,
+            bounds=Bounds(self._x_max, self._u_max, [m - b for m, b in zip(self._x_max, beta1)]),
             violation=viol, qp_status=out.qp_status, qp_iters=out.qp_iters, fallback=out.fallback,
             timing=out.timing, plan=plan)
         self.plant.step(u)

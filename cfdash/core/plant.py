@@ -119,7 +119,7 @@ class Plant:
     def observe(self) -> np.ndarray:
         """y[t] = C(t) x[t] + v[t]."""
         C = self.schedule.at("C", self.t)
-        return C @ self.x + self.scenario.sigma_v * self.rng.standard_normal(2)
+        return np.dot(C, self.x) + self.scenario.sigma_v * self.rng.standard_normal(2)
 
     def step(self, u: float) -> None:
         """Advance x[t] -> x[t+1] with input u[t]."""
@@ -128,5 +128,5 @@ class Plant:
         B = self.schedule.at("B", self.t)
         nl = np.array([sc.rho * np.tanh(self.x[0]), 0.0])
         w = sc.sigma_w * self.rng.standard_normal(2)
-        self.x = A @ self.x + B[:, 0] * u + nl + w
+        self.x = np.dot(A, self.x) + B[:, 0] * u + nl + w
         self.t += 1

@@ -113,7 +113,8 @@ def plan_variances(model: LatentModel, cov0: np.ndarray, trans: list, decs: list
             Qs[:, np.arange(nz), np.arange(nz)] = qvar
         else:
             Qs = [model.process_cov(zs[k], float(us[k])) for k in range(N)]
-        covs = propagate_cov(cov0, [tr[0] for tr in trans], Qs)
+        As = getattr(trans, "A", None)
+        covs = propagate_cov(cov0, As if As is not None else [tr[0] for tr in trans], Qs)
     P = np.array(covs)
     if model.constant_decoder:
         D, _, Rx = decs[0]

@@ -84,6 +84,8 @@ class _Head:
         self.H = self.W1.shape[0]
         self._memo: dict[bytes, np.ndarray] = {}
         self._points: dict[bytes, _Point] = {}
+        self._X0 = np.zeros((self.din + self.H, 1 + self.din))
+        self._X0[:self.din, 1:] = np.eye(self.din)
         self.refresh()
 
     def refresh(self) -> None:
@@ -106,12 +108,11 @@ class _Head:
         m1 = a1 > 0.0
         a2 = self.W2 @ (a1 * m1) + self.b2
         m2 = a2 > 0.0
-        X = np.empty((din + self.H, 1 + din))
+        X = self._X0.copy()                     # [[., I], [., .]]
         X[:din, 0] = a
-        X[:din, 1:] = np.eye(din)
         X[din:, 0] = a2 * m2
         X[din:, 1:] = m2[:, None] * (self.W2 @ (m1[:, None] * self.W1))
-        X.flags.writeable = False
+        X.setflags(write=False)
         if len(self._memo) > 256:
             self._memo.clear()
         self._memo[key] = X
@@ -131,8 +132,9 @@ class _Head:
         lv = out[dm:]
         live = (lv > LV_MIN) & (lv < LV_MAX)
         var = np.exp(np.minimum(np.maximum(lv, LV_MIN), LV_MAX))
-        for arr in (R, out, live, var):
-            arr.flags.writeable = False
+        R.setflags(write=False)
+        out.setflags(write=False)
+        var.setflags(write=False)
         pt = _Point(out[:dm], var, R[:dm, 1:], R[:, 1:], live, X[din:, 0], X[din:, 1:])
         if len(self._points) > 64:
             self._points = {}
@@ -252,15 +254,19 @@ class DeepModel(LatentModel):
         c = mean - np.einsum("kij,kj->ki", A, a[:, :nz]) - B[:, :, 0] * a[:, nz:]
         if len(self._qcache) > 256:
             self._qcache.clear()
-        for k in range(n):
-            self._qcache[a[k].tobytes()] = var[k]
+        # Q at these points for process_cov; keys = each row's bytes (a is C-contiguous: slices of one buffer)
+        buf, w = a.tobytes(), 8 * (nz + 1)
+        self._qcache.update(zip([buf[i:i + w] for i in range(0, len(buf), w)], var))
         return Along([(A[k], B[k], c[k]) for k in range(n)], A=A, B=B, c=c, qvar=var, at=(zs, us))
 
     def decoders_along(self, zs):
         zs = np.asarray(zs, float)
         mean, var, Jm = self.d.batch(zs)
         e = mean - np.einsum("kij,kj->ki", Jm, zs)
-        return Along([(Jm[k], e[k], _diag(var[k])) for k in range(len(zs))], D=Jm, e=e, rxvar=var)
+        n, d = var.shape
+        Rx = np.zeros((n, d, d))
+        Rx[:, np.arange(d), np.arange(d)] = var     # _diag(var[k]) for every k at once
+        return Along([(Jm[k], e[k], Rx[k]) for k in range(n)], D=Jm, e=e, rxvar=var)
 
     def initial_belief(self) -> Belief:
         """The latent point that decodes to the origin (Newton on the decoder), covariance 0.01 I."""
