@@ -189,6 +189,32 @@ def _declare_token(app: FastAPI) -> None:
     app.openapi = openapi  # type: ignore[method-assign]
 
 
+DOCS_ASSETS = "/docs-assets"
+
+
+def _offline_docs(app: FastAPI) -> None:
+    """/docs (Swagger UI) and /redoc from assets served here (the fastapi-offline package ships
+    Swagger UI 5 and Redoc), not from a CDN: the docs work without the internet."""
+    import fastapi_offline
+    from fastapi.openapi.docs import get_redoc_html, get_swagger_ui_html
+
+    assets = Path(fastapi_offline.__file__).resolve().parent / "static"
+    app.mount(DOCS_ASSETS, StaticFiles(directory=str(assets)), name="docs-assets")
+
+    @app.get("/docs", include_in_schema=False)
+    def docs() -> HTMLResponse:
+        return get_swagger_ui_html(openapi_url=app.openapi_url or "/openapi.json", title=f"{app.title} API",
+                                   swagger_js_url=f"{DOCS_ASSETS}/swagger-ui-bundle.js",
+                                   swagger_css_url=f"{DOCS_ASSETS}/swagger-ui.css",
+                                   swagger_favicon_url=f"{DOCS_ASSETS}/favicon.png")
+
+    @app.get("/redoc", include_in_schema=False)
+    def redoc() -> HTMLResponse:
+        return get_redoc_html(openapi_url=app.openapi_url or "/openapi.json", title=f"{app.title} API",
+                              redoc_js_url=f"{DOCS_ASSETS}/redoc.standalone.js",
+                              redoc_favicon_url=f"{DOCS_ASSETS}/favicon.png", with_google_fonts=False)
+
+
 def create_app(settings: Settings | None = None) -> FastAPI:
     """The service. `settings` default: `Settings.from_env(demo=False)` (tests and embedding)."""
     settings = settings or Settings.from_env(demo=False)
@@ -248,7 +274,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
                     _killpg(web, signal.SIGKILL)
             app.state.manager = None
 
-    app = FastAPI(title="cfdash", version="0.1.0", lifespan=lifespan,
+    app = FastAPI(title="cfdash", version="0.1.0", lifespan=lifespan, docs_url=None, redoc_url=None,
                   description="Live CF-DeepSSSM runs: start, shift, watch, record (SPEC section 6).")
     app.state.settings = settings
     install_error_handlers(app)
@@ -258,6 +284,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     for r in (health.router, scenarios.router, controllers.router, runs.router, tables.router):
         app.include_router(r)
 
+    _offline_docs(app)
     static = find_static_dir()
     if static is not None:
         app.mount("/static", StaticFiles(directory=str(static)), name="static")

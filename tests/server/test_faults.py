@@ -422,3 +422,17 @@ def test_the_panels_links_carry_the_token():
                                                                "http://127.0.0.1:8000/")
     rrd, page = api_links("http://h:1", "abc", "t+k/=")
     assert rrd == "http://h:1/runs/abc/recording.rrd?token=t%2Bk%2F%3D" and page == "http://h:1/?token=t%2Bk%2F%3D"
+
+
+def test_docs_page_and_its_assets_come_from_the_service(client):
+    """Item 13: /docs names no other host; its script and style are served here."""
+    import re
+
+    page = client.get("/docs")
+    assert page.status_code == 200
+    urls = re.findall(r'(?:src|href)=["\']([^"\']+)', page.text) + re.findall(r"url: ?'([^']+)'", page.text)
+    assert urls and all(u.startswith("/") for u in urls), urls
+    for u in urls:
+        r = client.get(u)
+        assert r.status_code == 200 and len(r.content) > 100, u
+    assert client.get("/redoc").status_code == 200
