@@ -29,7 +29,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .models.base import Belief, LatentModel, Predictive, _eye, fast_init, inv_sym
+from .models.base import Belief, LatentModel, Predictive, fast_init, inv_sym, kalman_gain
 
 _dot = np.dot
 try:   # LAPACK's gesv without np.linalg.solve's wrapper (8 us -> 1.6 us for these 2..10-square systems)
@@ -216,11 +216,11 @@ def adapt_step(cfg: AdaptConfig, prior: AdaptPrior, state: AdaptState, model: La
 
 
 def carry_sensitivity(state: AdaptState, sens: tuple[np.ndarray, np.ndarray] | None,
-                      pred: Predictive) -> AdaptState:
+                      pred: Predictive, gain: tuple[np.ndarray, np.ndarray] | None = None) -> AdaptState:
     """psi_{t+1} = (I - K C) dzpred/dtheta - K d(Cz)/dtheta, with the gain K of the predictive under
-    theta[t+1] (the filter's next update uses that same predictive)."""
+    theta[t+1] (the filter's next update uses that same predictive; `gain` = kalman_gain(pred))."""
     if sens is None:
         return state
-    K = _dot(inv_sym(pred.o_cov), _dot(pred.C, pred.z_cov)).T
-    psi = _dot(_eye(len(K)) - _dot(K, pred.C), sens[0]) - _dot(K, sens[1])
+    K, IKC = gain if gain is not None else kalman_gain(pred)
+    psi = _dot(IKC, sens[0]) - _dot(K, sens[1])
     return AdaptState(state.F, psi)

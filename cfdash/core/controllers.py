@@ -27,7 +27,7 @@ import numpy as np
 from .adaptation import AdaptConfig, AdaptPrior, AdaptState, adapt_step, carry_sensitivity
 from .bank import HYPOTHESIS_BLOCKS, HypothesisBank, HypothesisConfig
 from .bmpc import BMPC, MPCConfig, QPResult
-from .models.base import Belief, LatentModel, Predictive, fast_init, gauss_logpdf, predict, update
+from .models.base import Belief, LatentModel, Predictive, fast_init, gauss_logpdf, kalman_gain, predict, update
 from .records import Timing
 from .scenario import Scenario
 from .surprise import SurpriseMonitor, SurpriseStats
@@ -270,17 +270,19 @@ class Controller:
             self._harm_check(t, y, -s.raw)
         t1 = time.perf_counter()
         alpha = eta = cfi = drift = dnorm = 0.0
+        gain = None
         if self.adapt_cfg is not None and self.prior is not None and self.belief is not None:
             active, anchor = self._structure(t, y, s)
             res = adapt_step(self.adapt_cfg, self.prior, self.adapt_state, m, self.belief, self.u_prev, y,
                              t - 1, self.t_event, s.norm, active, anchor)
             m.set_params(res.theta)
             pred = predict(m, self.belief, self.u_prev, t - 1)   # the predictive under theta[t+1]
-            self.adapt_state = carry_sensitivity(res.state, res.sens, pred)
+            gain = kalman_gain(pred) if res.sens is not None else None   # shared with the update below
+            self.adapt_state = carry_sensitivity(res.state, res.sens, pred, gain)
             a = res.report
             alpha, eta, cfi, drift, dnorm = a.alpha, a.eta, a.cfi, a.drift, a.delta_norm
         t2 = time.perf_counter()
-        self.belief = update(m, pred, y)
+        self.belief = update(m, pred, y, gain)
         self.y_prev = y
         b = self.belief
         D0, e0, _ = m.decoder(b.mean)
@@ -296,7 +298,7 @@ class Controller:
             z = b.mean
             As = getattr(trans, "A", None)   # the stacked form of an `Along` (the same numbers)
             if As is not None:
-                Bu, cs = trans.B[:, :, 0] * us[:, None], trans.c
+                Bu, cs = trans.B[:, :, 0] * us[:, None], trans.c  # type: ignore[attr-defined]
                 for k in range(self.N):
                     z = np.dot(As[k], z) + Bu[k] + cs[k]
                     z_nom[k] = z

@@ -17,6 +17,7 @@ Lemma 1 uses the latter). beta is capped at `cap` * x_max so the tightened box n
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 from functools import lru_cache
 from statistics import NormalDist
@@ -57,7 +58,8 @@ def _quantile(d: float) -> float:
     return NormalDist().inv_cdf(1.0 - d)
 
 
-def propagate_cov(Sigma0: np.ndarray, As: list[np.ndarray], Qs: list[np.ndarray]) -> list[np.ndarray]:
+def propagate_cov(Sigma0: np.ndarray, As: Sequence[np.ndarray] | np.ndarray,
+                  Qs: Sequence[np.ndarray] | np.ndarray) -> list[np.ndarray]:
     """[Sigma_1, ..., Sigma_N] with Sigma_{k+1} = A_k Sigma_k A_k^T + Q_k."""
     out = []
     S = Sigma0
@@ -109,8 +111,9 @@ def plan_variances(model: LatentModel, cov0: np.ndarray, trans: list, decs: list
         if qvar is not None and at is not None and at[0] is zs and at[1] is us and len(qvar) == N:
             # the model evaluated Q at these very points with the transitions (`Along`): diag(qvar[k])
             nz = qvar.shape[1]
-            Qs = np.zeros((N, nz, nz))
-            Qs[:, np.arange(nz), np.arange(nz)] = qvar
+            Qd = np.zeros((N, nz, nz))
+            Qd[:, np.arange(nz), np.arange(nz)] = qvar
+            Qs: Sequence[np.ndarray] | np.ndarray = Qd
         else:
             Qs = [model.process_cov(zs[k], float(us[k])) for k in range(N)]
         As = getattr(trans, "A", None)

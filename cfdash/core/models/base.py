@@ -28,7 +28,7 @@ def fast_init(cls: type[_T]) -> type[_T]:
     """Give a frozen dataclass an __init__ that fills the instance dict directly (the generated one
     goes through object.__setattr__ per field, about 2.5x slower; these are built several times per
     step). Same signature and defaults (plain defaults only), still frozen, same eq/repr/hash."""
-    fs = fields(cls)
+    fs = fields(cls)  # type: ignore[arg-type]
     if any(f.default_factory is not MISSING or not f.init for f in fs) or hasattr(cls, "__post_init__"):
         raise TypeError(f"fast_init: {cls.__name__} needs plain fields")
     args = ", ".join(f.name if f.default is MISSING else f"{f.name}=__dflt_{f.name}" for f in fs)
@@ -37,7 +37,7 @@ def fast_init(cls: type[_T]) -> type[_T]:
     exec(f"def __init__(self, {args}):\n    __d = self.__dict__\n{body}", ns)
     init = ns["__init__"]
     init.__qualname__ = f"{cls.__qualname__}.__init__"
-    cls.__init__ = init  # type: ignore[misc]
+    cls.__init__ = init  # type: ignore[misc,method-assign]
     return cls
 
 LOG2PI = float(np.log(2.0 * np.pi))
@@ -279,8 +279,15 @@ def predict(model: LatentModel, b: Belief, u: float, t: int) -> Predictive:
     return Predictive(zm, P, om, 0.5 * (S + S.T), C)
 
 
-def update(model: LatentModel, pred: Predictive, y: np.ndarray) -> Belief:
-    """EKF measurement update (Joseph form)."""
+def kalman_gain(pred: Predictive) -> tuple[np.ndarray, np.ndarray]:
+    """(K, I - K C) of the EKF update with this predictive (what `update` computes)."""
+    K = _dot(inv_sym(pred.o_cov), _dot(pred.C, pred.z_cov)).T
+    return K, _eye(len(pred.z_cov)) - _dot(K, pred.C)
+
+
+def update(model: LatentModel, pred: Predictive, y: np.ndarray,
+           gain: tuple[np.ndarray, np.ndarray] | None = None) -> Belief:
+    """EKF measurement update (Joseph form). `gain`: `kalman_gain(pred)` when the caller has it."""
     C, P, S = pred.C, pred.z_cov, pred.o_cov
     if model.memo_covariances:
         R = model.obs_cov()
@@ -288,13 +295,11 @@ def update(model: LatentModel, pred: Predictive, y: np.ndarray) -> Belief:
         memo = _memo(model)
         hit = memo.get(key)
         if hit is None:
-            K = _dot(inv_sym(S), _dot(C, P)).T
-            IKC = _eye(len(P)) - _dot(K, C)
+            K, IKC = gain if gain is not None else kalman_gain(pred)
             Pn = _dot(_dot(IKC, P), IKC.T) + _dot(_dot(K, R), K.T)
             hit = memo[key] = _frozen(K, 0.5 * (Pn + Pn.T))
         return Belief(pred.z_mean + _dot(hit[0], y - pred.o_mean), hit[1])
-    K = _dot(inv_sym(S), _dot(C, P)).T
+    K, IKC = gain if gain is not None else kalman_gain(pred)
     m = pred.z_mean + _dot(K, y - pred.o_mean)
-    IKC = _eye(len(m)) - _dot(K, C)
     Pn = _dot(_dot(IKC, P), IKC.T) + _dot(_dot(K, model.obs_cov()), K.T)
     return Belief(m, 0.5 * (Pn + Pn.T))
