@@ -82,6 +82,21 @@ def _propagate_ti(Sigma0: np.ndarray, A: np.ndarray, Q: np.ndarray, N: int) -> n
     return P
 
 
+def _decoded_variances(D: np.ndarray, P: np.ndarray, Rx: np.ndarray) -> np.ndarray:
+    """diag(D P_k D^T) + diag(Rx) for a constant decoder. D = I (the linear family): the einsum's sum
+    for entry i has the single nonzero term P_kii (the others are 0 * P, exactly 0 for finite P), so
+    the diagonal is the same number."""
+    n = D.shape[0]
+    if D.shape == P.shape[1:] and D.tobytes() == _eye_bytes(n) and np.isfinite(P).all():
+        return P[:, np.arange(n), np.arange(n)] + np.diag(Rx)
+    return np.einsum("ij,kjl,il->ki", D, P, D) + np.diag(Rx)
+
+
+@lru_cache(maxsize=8)
+def _eye_bytes(n: int) -> bytes:
+    return np.eye(n).tobytes()
+
+
 def plan_variances(model: LatentModel, cov0: np.ndarray, trans: list, decs: list, zs: np.ndarray,
                    us: np.ndarray) -> np.ndarray:
     """Physical marginal variances (N, nx) along the plan: diag(D_k Sigma_k D_k^T + Rx_k), with
@@ -91,19 +106,24 @@ def plan_variances(model: LatentModel, cov0: np.ndarray, trans: list, decs: list
     if model.time_invariant:
         A = trans[0][0]
         Q = model.process_cov(zs[0], float(us[0]))
-        if model.memo_covariances and model.constant_decoder:
-            # a function of (A, Q, cov0, D, Rx) only: memoised on those numbers (see LatentModel)
+        if model.constant_decoder:
             D, _, Rx = decs[0]
-            key = (b"v", N, A.tobytes(), Q.tobytes(), cov0.tobytes(), D.tobytes(), Rx.tobytes())
-            memo = model.__dict__.setdefault("_pv_memo", {})
-            pv = memo.get(key)
-            if pv is None:
-                pv = np.einsum("ij,kjl,il->ki", D, _propagate_ti(cov0, A, Q, N), D) + np.diag(Rx)
-                pv.flags.writeable = False
-                if len(memo) > 16:
-                    memo.clear()
-                memo[key] = pv
-            return pv
+            steady = model.memo_covariances and model.__dict__.get("_pv_A") is A
+            if model.memo_covariances:
+                model.__dict__["_pv_A"] = A
+            if steady:
+                # a function of (A, Q, cov0, D, Rx) only: memoised on those numbers (see LatentModel)
+                key = (b"v", N, A.tobytes(), Q.tobytes(), cov0.tobytes(), D.tobytes(), Rx.tobytes())
+                memo = model.__dict__.setdefault("_pv_memo", {})
+                pv = memo.get(key)
+                if pv is None:
+                    pv = _decoded_variances(D, _propagate_ti(cov0, A, Q, N), Rx)
+                    pv.setflags(write=False)
+                    if len(memo) > 16:
+                        memo.clear()
+                    memo[key] = pv
+                return pv
+            return _decoded_variances(D, _propagate_ti(cov0, A, Q, N), Rx)
         covs = propagate_cov(cov0, [A] * N, [Q] * N)
     else:
         at = getattr(trans, "at", None)

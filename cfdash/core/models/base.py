@@ -247,6 +247,16 @@ def _memo(model: LatentModel) -> dict:
     return d
 
 
+def _steady(model: LatentModel, slot: str, M: np.ndarray) -> bool:
+    """True when M is the very array this slot saw last time (a model that is not being adapted hands
+    out the same matrices every step): only then is a memo lookup worth its key. An adapted model's
+    matrices are new arrays every step, so it skips the memo (which is always safe to skip)."""
+    d = model.__dict__
+    same = d.get(slot) is M
+    d[slot] = M
+    return same
+
+
 def _frozen(*arrs: np.ndarray) -> tuple:
     for a in arrs:
         a.setflags(write=False)
@@ -257,7 +267,7 @@ def predict(model: LatentModel, b: Belief, u: float, t: int) -> Predictive:
     """EKF time update and observation predictive: z' = f(z,u), P' = A P A^T + Q, S = C P' C^T + R."""
     A, B, c = model.transition(b.mean, u, t)
     zm = _dot(A, b.mean) + B[:, 0] * u + c
-    if model.memo_covariances:
+    if model.memo_covariances and _steady(model, "_memo_A", A):
         # the same arithmetic as below, on the same numbers, done once per distinct (A, Q, C, R, P)
         Q = model.process_cov(b.mean, u)
         C, d = model.observation(zm, t + 1)
@@ -289,7 +299,7 @@ def update(model: LatentModel, pred: Predictive, y: np.ndarray,
            gain: tuple[np.ndarray, np.ndarray] | None = None) -> Belief:
     """EKF measurement update (Joseph form). `gain`: `kalman_gain(pred)` when the caller has it."""
     C, P, S = pred.C, pred.z_cov, pred.o_cov
-    if model.memo_covariances:
+    if model.memo_covariances and _steady(model, "_memo_C", C):
         R = model.obs_cov()
         key = (b"u", C.tobytes(), P.tobytes(), S.tobytes(), R.tobytes())
         memo = _memo(model)
