@@ -129,13 +129,14 @@ def _journal_lines(path: Path) -> list[dict]:
     return [json.loads(x) for x in path.read_text().splitlines(keepends=True) if x.endswith("\n")]
 
 
-@pytest.mark.slow  # 180 runs, killed after 10 s, then resumed (about 30 s on 2 busy cores)
+@pytest.mark.slow  # 180 runs, killed mid-sweep, then resumed (about 30 s on 2 busy cores)
 def test_sweep_killed_after_10s_and_resumed_loses_and_redoes_nothing(tmp_path):
     out, journal = tmp_path / "s.parquet", tmp_path / "s.journal.jsonl"
     p = subprocess.Popen(_sweep(out, "--quiet"), stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
     t0 = time.monotonic()
-    while time.monotonic() - t0 < 10 and p.poll() is None:
-        time.sleep(0.1)
+    # killed once some runs are journaled (at most 10 s): a fixed 10 s let a fast machine finish all 180
+    while time.monotonic() - t0 < 10 and p.poll() is None and len(_journal_lines(journal)) < 20:
+        time.sleep(0.05)
     if p.poll() is None:
         p.send_signal(signal.SIGKILL)  # no chance to clean up: the hardest case
     p.wait(30)
