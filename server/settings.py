@@ -89,8 +89,9 @@ class Settings:
         if self.public_url:
             from urllib.parse import urlsplit
 
-            if urlsplit(self.public_url).hostname:
-                names.add(urlsplit(self.public_url).hostname.lower())
+            public_host = urlsplit(self.public_url).hostname
+            if public_host:
+                names.add(public_host.lower())
         return frozenset(names)
 
     @property
