@@ -71,6 +71,7 @@ def test_cli_run_model_deep_prints_one_json_object():
     assert d["model"] == "deep" and d["steps"] == 120 and d["metrics"]["violations"] == 0
 
 
+@pytest.mark.slow
 def test_cli_train_writes_a_loadable_checkpoint(tmp_path):
     ck = tmp_path / "ck.npz"
     out = subprocess.run([sys.executable, "-m", "cfdash.cli", "train", "--out", str(ck), "--epochs", "1",

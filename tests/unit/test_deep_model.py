@@ -38,6 +38,7 @@ def _belief() -> Belief:
 
 
 # ------------------------------------------------------------------------------------- training
+@pytest.mark.slow
 def test_elbo_improves_on_a_short_training_run(tiny_trained):
     _, meta, hist = tiny_trained
     assert hist[0]["epoch"] == 0 and len(hist) == TINY.epochs + 2 + TINY.encoder_epochs
