@@ -22,6 +22,7 @@ import subprocess
 import sys
 from contextlib import asynccontextmanager
 from pathlib import Path
+from typing import Any
 
 from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
@@ -35,10 +36,10 @@ from cfdash.core.scenario import A1, A2, ScenarioError, parse_shift
 
 from .errors import ConflictError, RunLimitError, StorageError, UnknownRun, storage_error
 from .guard import Guard, RedactToken
-from .limits import SHUTDOWN_JOIN_S
+from .limits import MAX_BODY_BYTES, SHUTDOWN_JOIN_S
 from .manager import RunManager
 from .routes import controllers, health, runs, scenarios, tables
-from .schemas import field_path
+from .schemas import ErrorOut, field_path
 from .settings import Settings
 from .worker import Cycle
 
@@ -134,8 +135,34 @@ def install_error_handlers(app: FastAPI) -> None:
     @app.exception_handler(StarletteHTTPException)
     async def _http(request: Request, exc: StarletteHTTPException) -> JSONResponse:
         d = str(exc.detail)
-        return JSONResponse({"detail": d, "field": _field_of(d)}, status_code=exc.status_code,
-                            headers=getattr(exc, "headers", None))
+        headers = dict(getattr(exc, "headers", None) or {})
+        if exc.status_code == 400 and d == "There was an error parsing the body":   # e.g. not UTF-8
+            return _error(422, "body: is not valid JSON (UTF-8)", "body")
+        if exc.status_code == 405:   # every method of the path, not only those of the route matched first
+            headers["Allow"] = ", ".join(allowed_methods(request))
+        return JSONResponse({"detail": d, "field": _field_of(d)}, status_code=exc.status_code, headers=headers)
+
+
+def allowed_methods(request: Request) -> list[str]:
+    """The methods some route takes at the request's path (the Allow of a 405): each is tried on the
+    app's routes as they match requests (included routers too)."""
+    from starlette.routing import Match
+
+    out = []
+    for m in ("GET", "HEAD", "POST", "PUT", "PATCH", "DELETE"):
+        scope = {**request.scope, "method": m}
+        if any(route.matches(scope)[0] == Match.FULL for route in request.app.routes):
+            out.append(m)
+    return out
+
+
+# Answers any route may give (the front door and the data dir), documented on every operation.
+COMMON_RESPONSES: dict[int | str, dict[str, Any]] = {
+    400: {"model": ErrorOut, "description": "the Host is not a name of this service (field: host)"},
+    413: {"model": ErrorOut, "description": f"the body is over {MAX_BODY_BYTES} bytes"},
+    503: {"model": ErrorOut, "description": "the data dir (or a run's file in it) is unavailable"},
+    507: {"model": ErrorOut, "description": "the data dir's disk is full"},
+}
 
 
 def _start_rerun_web(settings: Settings) -> tuple[subprocess.Popen | None, str | None]:
@@ -274,8 +301,14 @@ def create_app(settings: Settings | None = None) -> FastAPI:
                     _killpg(web, signal.SIGKILL)
             app.state.manager = None
 
+    responses = dict(COMMON_RESPONSES)
+    if settings.token:
+        responses[401] = {"model": ErrorOut, "description": "the token is missing or wrong"}
     app = FastAPI(title="cfdash", version="0.1.0", lifespan=lifespan, docs_url=None, redoc_url=None,
-                  description="Live CF-DeepSSSM runs: start, shift, watch, record (SPEC section 6).")
+                  responses=responses,
+                  description="Live CF-DeepSSSM runs: start, shift, watch, record (SPEC section 6). "
+                              f"Request bodies: at most {MAX_BODY_BYTES} bytes. With CFDASH_TOKEN set, every "
+                              "route but GET /health needs `Authorization: Bearer <token>`.")
     app.state.settings = settings
     install_error_handlers(app)
     app.add_middleware(Guard, settings=settings)

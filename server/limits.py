@@ -8,7 +8,8 @@ MAX_STEPS = 100_000_000          # `steps`, and a scenario_spec's `steps`
 MIN_RATE_HZ = 0.001              # `rate_hz`: at slowest a step every 1000 s
 MAX_RATE_HZ = 10_000.0           # `rate_hz`
 MAX_SEED = 2**32 - 1             # `seed` (>= 0)
-MAX_STEP_INDEX = 2**62           # a step number: a shift's `at`, the `since` of a page or a stream
+MAX_STEP_INDEX = 2**53           # a step number: a shift's `at`, the `since` of a page or a stream (a JSON
+                                 # number is exact up to 2**53, whether read as an int or a float)
 MAX_SCENARIO_SHIFTS = 500        # shifts in a `scenario_spec` (the core builds their schedule up front,
                                  # in time growing with the square of their number: 0.2 s here)
 MAX_LIVE_SHIFTS = 1000           # shifts injected into one run (POST /runs/{id}/shifts, the panel)

@@ -14,13 +14,14 @@ from typing import Annotated, Any, Literal
 
 from pydantic import (
     BaseModel,
+    BeforeValidator,
     ConfigDict,
     Discriminator,
     Field,
     StrictFloat,
-    StrictInt,
     Tag,
     ValidationError,
+    WithJsonSchema,
     model_validator,
 )
 from pydantic_core import InitErrorDetails, PydanticCustomError
@@ -81,8 +82,27 @@ def _enum(names: Any) -> Any:
     return lambda schema: schema.update(enum=list(names()))
 
 
+controller_enum = _enum(registry.controller_names)
 Num = StrictFloat                       # a JSON number (an int is one); not a string, not a boolean
-Int = StrictInt
+def _whole(v: Any) -> Any:
+    """A JSON integer: an int, or a number with no fraction (82056.0, as JSON Schema's "integer"
+    has it); never a boolean or a string."""
+    if isinstance(v, bool) or not isinstance(v, (int, float)):
+        raise PydanticCustomError("int_type", "Input should be a valid integer")
+    if isinstance(v, float):
+        if not v.is_integer():
+            raise PydanticCustomError("int_from_float", "Input should be a valid integer, got a number with a "
+                                                        "fractional part")
+        return int(v)
+    return v
+
+
+Int = Annotated[int, BeforeValidator(_whole)]
+
+
+def IntIn(lo: int, hi: int) -> Any:   # noqa: N802 - a type
+    """An Int in [lo, hi], said so in the schema also inside a union (`IntIn(1, 9) | None`)."""
+    return Annotated[Int, Field(ge=lo, le=hi), WithJsonSchema({"type": "integer", "minimum": lo, "maximum": hi})]
 Row2 = Annotated[list[Num], Field(min_length=2, max_length=2)]
 Row1 = Annotated[list[Num], Field(min_length=1, max_length=1)]
 Mat22 = Annotated[list[Row2], Field(min_length=2, max_length=2, description="a 2x2 matrix")]
@@ -124,7 +144,7 @@ class ShiftSpec(ShiftFields):
     """A shift of a scenario object (SPEC section 2)."""
 
     model_config = ConfigDict(extra="forbid", json_schema_extra=SHIFT_RULES)
-    at: Int = Field(..., ge=0, le=limits.MAX_STEP_INDEX, description="the step it applies from")
+    at: IntIn(0, limits.MAX_STEP_INDEX) = Field(..., description="the step it applies from")  # type: ignore[valid-type]
 
 
 class PlantSpec(Body):
@@ -174,7 +194,7 @@ class ScenarioSpec(Body):
 
     name: str = Field("custom", min_length=1, max_length=limits.MAX_SCENARIO_NAME)
     description: str = Field("", max_length=limits.MAX_DESCRIPTION)
-    steps: Int = Field(900, ge=1, le=limits.MAX_STEPS)
+    steps: IntIn(1, limits.MAX_STEPS) = 900   # type: ignore[valid-type]
     plant: PlantSpec
     reference: Reference = None          # type: ignore[assignment]
     constraints: ConstraintsSpec = None  # type: ignore[assignment]
@@ -194,8 +214,8 @@ class RunCreate(Body):
                             max_length=limits.MAX_CONTROLLER_NAME, json_schema_extra=_enum(registry.controller_names))
     model: str = Field("linear", description="a model family", max_length=limits.MAX_MODEL_NAME,
                        json_schema_extra=_enum(registry.model_names))
-    seed: Int = Field(0, ge=0, le=limits.MAX_SEED)
-    steps: Int | None = Field(None, ge=1, le=limits.MAX_STEPS)
+    seed: IntIn(0, limits.MAX_SEED) = 0   # type: ignore[valid-type]
+    steps: IntIn(1, limits.MAX_STEPS) | None = None   # type: ignore[valid-type]
     rate_hz: Annotated[StrictFloat, Field(ge=limits.MIN_RATE_HZ, le=limits.MAX_RATE_HZ)] | None = None
 
     @model_validator(mode="before")
@@ -271,7 +291,8 @@ class ShiftCreate(ShiftFields):
     """POST /runs/{id}/shifts: a shift of SPEC section 2; `at` omitted or null: the next step."""
 
     model_config = ConfigDict(extra="forbid", json_schema_extra=SHIFT_RULES)
-    at: Int | None = Field(None, ge=0, le=limits.MAX_STEP_INDEX, description="omitted or null: the next step")
+    at: IntIn(0, limits.MAX_STEP_INDEX) | None = Field(   # type: ignore[valid-type]
+        None, description="omitted or null: the next step")
 
     def to_shift(self) -> Shift:
         """The core's shift (ScenarioError naming the field: shapes, NaN, tau > 0, ...)."""

@@ -17,6 +17,8 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
+import numpy as np
+
 from cfdash.core.scenario import Shift
 
 from . import limits
@@ -26,6 +28,10 @@ from .limits import MAX_LAG_S, SUMMARY_EVERY_S
 from .run import ACTIVE, Run
 
 log = logging.getLogger("cfdash.server")
+
+# what a scenario whose numbers make no sense (a plant that cannot be fitted or that overflows) ends
+# a run with: the run fails saying so, the log says so in a line
+NUMERIC_FAILURES: tuple[type[BaseException], ...] = (np.linalg.LinAlgError, FloatingPointError, OverflowError)
 
 
 @dataclass(frozen=True)
@@ -222,7 +228,7 @@ class Worker(threading.Thread):
                     self._wait(self._next)
         except Exception as e:   # a crash marks the run failed, never the service
             final, error = "failed", describe(e)
-            if isinstance(e, (OSError, StorageError)):   # a storage fault, not a bug: no traceback
+            if isinstance(e, (OSError, StorageError, *NUMERIC_FAILURES)):   # not a bug: no traceback
                 log.error("run %s failed: %s", self.runs[0].id, error)
             else:
                 log.exception("run %s failed", self.runs[0].id)

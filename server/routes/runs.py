@@ -30,7 +30,7 @@ from ..limits import (
     SSE_QUEUE,
 )
 from ..run import FINAL, StepEvent
-from ..schemas import CommandDone, ErrorOut, RunCreate, RunPublic, ShiftAccepted, ShiftCreate
+from ..schemas import CommandDone, ErrorOut, RunCreate, RunPublic, ShiftAccepted, ShiftCreate, controller_enum
 
 router = APIRouter(tags=["runs"])
 
@@ -39,10 +39,11 @@ ERRORS: dict[int | str, dict[str, Any]] = {404: {"model": ErrorOut}, 409: {"mode
 
 
 @router.post("/runs", status_code=201, response_model=RunPublic,
-             responses={**ERRORS, 401: {"model": ErrorOut}, 429: {"model": ErrorOut}})
+             responses={**ERRORS, 429: {"model": ErrorOut}})
 def create_run(body: RunCreate, manager: ManagerDep,
-               lockstep_with: Annotated[str | None, Query(max_length=MAX_LOCKSTEP_NAME, description=(
-                   "also start a baseline run of this controller, stepped in lockstep"))] = None) -> dict:
+               lockstep_with: Annotated[str, Query(max_length=MAX_LOCKSTEP_NAME, description=(
+                   "also start a baseline run of this controller, stepped in lockstep"),
+                   json_schema_extra=controller_enum)] = None) -> dict:   # type: ignore[assignment]
     """Start a run. `steps` omitted: the scenario's length; `steps: null`: until stopped."""
     ids = manager.create(body.to_run_spec(), lockstep_with=lockstep_with)
     return manager.get(ids[0])
@@ -61,7 +62,7 @@ def get_run(run_id: RunIdDep, manager: ManagerDep) -> dict:
 
 
 @router.post("/runs/{run_id}/shifts", status_code=202, response_model=ShiftAccepted,
-             responses={**ERRORS, 401: {"model": ErrorOut}})
+             responses=ERRORS)
 def inject_shift(run_id: RunIdDep, body: ShiftCreate, manager: ManagerDep) -> dict:
     """Inject a shift (SPEC section 2, `at` optional: the next step). Returns the step it applies at."""
     return manager.command(run_id, InjectShift(body.to_shift()))
@@ -72,19 +73,19 @@ def _command(run_id: str, manager, cmd: Command) -> dict:
     return {"id": run_id, "state": manager.get(run_id)["state"]}
 
 
-@router.post("/runs/{run_id}/pause", response_model=CommandDone, responses={**ERRORS, 401: {"model": ErrorOut}})
+@router.post("/runs/{run_id}/pause", response_model=CommandDone, responses=ERRORS)
 def pause_run(run_id: RunIdDep, manager: ManagerDep) -> dict:
     """Pause a running run (409 otherwise)."""
     return _command(run_id, manager, Pause())
 
 
-@router.post("/runs/{run_id}/resume", response_model=CommandDone, responses={**ERRORS, 401: {"model": ErrorOut}})
+@router.post("/runs/{run_id}/resume", response_model=CommandDone, responses=ERRORS)
 def resume_run(run_id: RunIdDep, manager: ManagerDep) -> dict:
     """Resume a paused run (409 otherwise)."""
     return _command(run_id, manager, Resume())
 
 
-@router.post("/runs/{run_id}/stop", response_model=CommandDone, responses={**ERRORS, 401: {"model": ErrorOut}})
+@router.post("/runs/{run_id}/stop", response_model=CommandDone, responses=ERRORS)
 def stop_run(run_id: RunIdDep, manager: ManagerDep) -> dict:
     """Stop a running or paused run; returns once its telemetry and recording are closed."""
     return _command(run_id, manager, Stop())
@@ -113,9 +114,20 @@ def _sse(event: str, data: str, id: str | None = None) -> bytes:
     return format_sse_event(data_str=data, event=event, id=id)
 
 
+SSE_EVENT_SCHEMA = {   # one event, as OpenAPI before 3.2 reads `schema` for an event stream
+    "type": "object", "required": ["data"],
+    "properties": {"event": {"type": "string", "enum": ["state", "step", "shift"]},
+                   "data": {"type": "string", "contentMediaType": "application/json",
+                            "description": "state: {id, state, t, error}; step: a step record (SPEC section 7); "
+                                           "shift: the shift event ({t, at, target, ...}, replayed: true for "
+                                           "those before the client came)"},
+                   "id": {"type": "string", "description": "the step t (step events)"},
+                   "retry": {"type": "integer"}}}
+
+
 @router.get("/runs/{run_id}/stream", responses={
     200: {"description": "Server-Sent Events: `state`, `step` (id = t) and `shift`",
-          "content": {"text/event-stream": {"schema": {"type": "string"}}}}, **ERRORS})
+          "content": {"text/event-stream": {"schema": SSE_EVENT_SCHEMA}}}, **ERRORS, 429: {"model": ErrorOut}})
 async def stream(run_id: RunIdDep, manager: ManagerDep, request: Request,
                  since: Annotated[int | None, Query(ge=0, le=MAX_STEP_INDEX,
                                                     description="replay the records from this step first")] = None,
