@@ -283,7 +283,7 @@ class DeepModel(LatentModel):
     def get_params(self) -> np.ndarray:
         f, o, nz, ny = self.f, self.o, self.nz, self.ny
         if self.adapt == "skip":
-            return np.concatenate([f.K[:, :nz].ravel(), f.K[:, nz], o.K.ravel()])
+            return np.concatenate((f.K[:, :nz], f.K[:, nz], o.K), axis=None)   # each flattened, row-major
         return np.concatenate([f.W3[:nz].ravel(), f.b3[:nz], o.W3[:ny].ravel(), o.b3[:ny]])
 
     def set_params(self, theta: np.ndarray) -> None:

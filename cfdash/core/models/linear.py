@@ -58,7 +58,7 @@ class LinearModel(LatentModel):
         return [item] * len(zs)
 
     def get_params(self) -> np.ndarray:
-        return np.concatenate([self.A.ravel(), self.B.ravel(), self.C.ravel()])
+        return np.concatenate((self.A, self.B, self.C), axis=None)   # each flattened, row-major
 
     def set_params(self, theta: np.ndarray) -> None:
         self.A = theta[0:4].reshape(2, 2).copy()
