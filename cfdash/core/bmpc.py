@@ -24,7 +24,10 @@ import osqp
 import scipy.sparse as sp
 
 INF = 1e30
-_clip = np._core.umath.clip  # type: ignore[attr-defined]  # the ufunc np.clip calls, without its Python-level argument handling
+try:   # the ufunc np.clip calls, without its Python-level argument handling (numpy >= 2 layout)
+    _clip = np._core.umath.clip  # type: ignore[attr-defined]
+except AttributeError:  # pragma: no cover - another numpy layout
+    _clip = np.clip
 _OK = (osqp.SolverStatus.OSQP_SOLVED, osqp.SolverStatus.OSQP_SOLVED_INACCURATE)
 
 
