@@ -28,13 +28,35 @@ import msgspec
 from .scenario import Scenario
 
 
-class Bounds(msgspec.Struct, frozen=True):
+class _Fields:
+    """Read access by field name too (`rec["timing"]["total_us"]`), for programs that read records as
+    the mappings of their JSON form; the project itself reads attributes."""
+
+    __slots__ = ()
+    __struct_fields__: tuple[str, ...]
+
+    def __getitem__(self, key: str) -> Any:
+        if key not in self.__struct_fields__:
+            raise KeyError(key)
+        return getattr(self, key)
+
+    def __contains__(self, key: object) -> bool:
+        return key in self.__struct_fields__ and getattr(self, str(key)) is not None
+
+    def get(self, key: str, default: Any = None) -> Any:
+        return getattr(self, key) if key in self.__struct_fields__ else default
+
+    def keys(self) -> list[str]:
+        return [k for k in self.__struct_fields__ if getattr(self, k) is not None]
+
+
+class Bounds(_Fields, msgspec.Struct, frozen=True):
     x_max: list[float]
     u_max: float
     x_tight: list[float]
 
 
-class Timing(msgspec.Struct, frozen=True):
+class Timing(_Fields, msgspec.Struct, frozen=True):
     """Controller time per step in microseconds (plant excluded)."""
 
     filter_us: float
@@ -47,7 +69,7 @@ class Timing(msgspec.Struct, frozen=True):
 TIMING_FIELDS: tuple[str, ...] = Timing.__struct_fields__
 
 
-class Plan(msgspec.Struct, frozen=True):
+class Plan(_Fields, msgspec.Struct, frozen=True):
     """The predicted plan over the horizon: physical states x_1..x_N, inputs u_0..u_{N-1}, tightening."""
 
     x: list[list[float]]
@@ -55,7 +77,7 @@ class Plan(msgspec.Struct, frozen=True):
     beta: list[list[float]]
 
 
-class StepRecord(msgspec.Struct, frozen=True, omit_defaults=True):
+class StepRecord(_Fields, msgspec.Struct, frozen=True, omit_defaults=True):
     t: int
     x: list[float]
     y: list[float]
