@@ -305,3 +305,42 @@ def test_concurrent_streams_beyond_the_limit_get_429_never_a_200_with_an_error(t
         _no_500(srv)
     finally:
         _stops_cleanly(srv)
+
+
+def _threads_rss(pid: int) -> tuple[int, float]:
+    th = rss = 0.0
+    for line in open(f"/proc/{pid}/status"):
+        if line.startswith("Threads:"):
+            th = int(line.split()[1])
+        elif line.startswith("VmRSS:"):
+            rss = int(line.split()[1]) / 1024
+    return int(th), rss
+
+
+@pytest.mark.slow
+def test_many_recorded_runs_leave_threads_and_memory_where_they_were(tmp_path):
+    """Item 2 (target), the short version of benchmarks/service_faults.py --runs 1000: 200 recorded
+    runs started and stopped, four at a time, leave the server's threads within 10 and its RSS
+    within 60 MB of where they were (before: +4 threads and ~1.7 MB per run)."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    srv = start_server(tmp_path / "data", "--no-demo", "--max-runs", "4")
+    try:
+        c = srv.client()
+
+        def one(_):
+            rid = c.post("/runs", json={"scenario": "nominal", "controller": "nominal", "steps": None}).json()["id"]
+            wait_for(lambda: c.get(f"/runs/{rid}").json()["t"] >= 20, every=0.005)
+            assert c.post(f"/runs/{rid}/stop").status_code == 200
+
+        with ThreadPoolExecutor(4) as ex:
+            list(ex.map(one, range(40)))   # warm-up: models, caches, pools
+            time.sleep(2)
+            th0, rss0 = _threads_rss(srv.proc.pid)
+            list(ex.map(one, range(200)))
+        time.sleep(2)
+        th1, rss1 = _threads_rss(srv.proc.pid)
+        assert th1 - th0 <= 10 and rss1 - rss0 <= 60, (th0, th1, rss0, rss1)
+        _no_500(srv)
+    finally:
+        _stops_cleanly(srv)
