@@ -265,7 +265,7 @@ CHI2_95_2D = 2.4477468306808166   # sqrt of the 95 % quantile of chi-square with
 # ----------------------------------------------------------------------------- diagnosis bar
 
 #: the order of the rows of the diagnosis bar (others, if a bank ever scores them, come after, by name)
-HYPOTHESIS_ORDER = ("none", "A", "B", "C", "A+B", "A+C", "B+C")
+HYPOTHESIS_ORDER = ("none", "gain", "A", "B", "C", "A+B", "A+C", "B+C")
 
 
 def hypothesis_key(name: str) -> tuple[int, str]:

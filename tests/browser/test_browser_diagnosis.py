@@ -11,6 +11,8 @@ import httpx
 import pytest
 from browser_helpers import Service, shot
 
+from cfdash.core.bank import HypothesisConfig
+
 pytestmark = pytest.mark.browser
 
 
@@ -53,7 +55,7 @@ def _stream_until(svc: Service, run_id: str, t_last: int) -> list[dict]:
 
 def _expected(recs: list[dict]) -> tuple[list[str], dict, str, int]:
     """(row names in order, the last record's scores, its hypothesis, the step of the first change)."""
-    order = ["none", "A", "B", "C", "A+B", "A+C", "B+C"]
+    order = ["none", "gain", "A", "B", "C", "A+B", "A+C", "B+C"]
     names = set().union(*(d["hypothesis_scores"] for d in recs)) | {recs[-1]["hypothesis"]}
     change = next(b["t"] for a, b in zip(recs, recs[1:], strict=False) if a["hypothesis"] != b["hypothesis"])
     return (sorted(names, key=lambda n: (order.index(n) if n in order else 99, n)), recs[-1]["hypothesis_scores"],
@@ -69,7 +71,7 @@ ROWS_JS = """(sel) => [...document.querySelectorAll(sel)].map(e => ({
 def _check_rows(rows: list[dict], recs: list[dict]) -> None:
     names, scores, hyp, _ = _expected(recs)
     assert [r["hyp"] for r in rows] == names, (rows, names)
-    assert len(rows) == 4, "cf's bank on the linear model scores none, A, B and C"
+    assert len(rows) == len(HypothesisConfig().hypotheses), "one row per hypothesis cf's bank scores"
     for r in rows:
         p = scores.get(r["hyp"], 0.0)
         assert float(r["p"]) == p, (r, p)             # the stream's number, exactly
