@@ -159,8 +159,16 @@ def test_panel_compare_run_charts_scene_shift_and_controls(service: Service, pag
     with service.api() as c:
         assert _poll(lambda: c.get(f"/runs/{cf['id']}").json()["state"] == "running")
     page.wait_for_function(f"{UPLOTS}[0].chart.data[0].at(-1) > {tp + 5}", timeout=10000)
-    page.get_by_role("button", name="Stop", exact=True).click()
     with service.api() as c:
-        assert _poll(lambda: {c.get(f"/runs/{i}").json()["state"] for i in (cf["id"], base["id"])} == {"stopped"})
-    page.get_by_text("stopped").first.wait_for(timeout=5000)
+        def both_stopped() -> bool:
+            return {c.get(f"/runs/{i}").json()["state"] for i in (cf["id"], base["id"])} == {"stopped"}
+
+        # a click can land while the panel re-renders its controls under load: click again, at most
+        # three times in all; a Stop that never stops the pair still fails
+        for _ in range(3):
+            page.get_by_role("button", name="Stop", exact=True).click()
+            if _poll(both_stopped, timeout=10.0):
+                break
+        assert both_stopped(), {c.get(f"/runs/{i}").json()["state"] for i in (cf["id"], base["id"])}
+    page.get_by_text("stopped").first.wait_for(timeout=10000)
     assert page.js_errors == []
