@@ -80,6 +80,7 @@ class HypothesisConfig:
     max_samples: int = 300        # the fit uses at most the latest this many samples
     every: int = 5                # refit every this many steps
     gn_iters: int = 3             # Gauss-Newton iterations per refit of the sensor hypothesis
+    onset_steps: int = 8          # samples before the event kept for the change point (0: no onset term)
 
     def __post_init__(self) -> None:
         unknown = [h for h in self.hypotheses if h not in HYPOTHESIS_BLOCKS]
@@ -89,6 +90,8 @@ class HypothesisConfig:
         if self.margin < 0 or self.separation < 0 or self.c_prior < 0:
             raise ValueError(f"margin, separation and c_prior must be >= 0, got {self.margin}, "
                              f"{self.separation}, {self.c_prior}")
+        if self.onset_steps < 0:
+            raise ValueError(f"onset_steps must be >= 0, got {self.onset_steps}")
         if not 1 <= self.early_steps <= self.min_steps <= self.max_samples:
             raise ValueError(f"need 1 <= early_steps <= min_steps <= max_samples, got {self.early_steps}, "
                              f"{self.min_steps}, {self.max_samples}")
@@ -109,6 +112,12 @@ def _loglik_rss2(R: np.ndarray, n: int) -> np.ndarray:
     if bad.any():   # not positive definite by rounding: the general log-determinant
         det[bad] = np.exp(np.linalg.slogdet(S[bad])[1])
     return -0.5 * n * (np.log(det) + 2 * (1.0 + LOG2PI))
+
+
+def _logsumexp(a: np.ndarray) -> np.ndarray:
+    """log sum exp over the last axis of a (H, K) array: (H,)."""
+    m = a.max(axis=1)
+    return m + np.log(np.exp(a - m[:, None]).sum(axis=1))
 
 
 def _w(F: np.ndarray, G: np.ndarray) -> np.ndarray:
@@ -169,6 +178,12 @@ class HypothesisBank:
         self._k = 0
         self._A0 = self._C0 = np.eye(2)
         self._B0 = np.zeros(2)
+        # the onset: the latest samples seen while closed or open (consecutive steps only), the ones
+        # from before the event that opened the bank, and the event's own first sample
+        self._recent: deque[np.ndarray] = deque(maxlen=cfg.onset_steps)
+        self._seen: tuple[int, np.ndarray] | None = None
+        self._pre = np.zeros((0, 5))
+        self._q: np.ndarray | None = None
 
     def reset(self) -> None:
         """Close and forget: the controller returned to its starting model."""
@@ -192,6 +207,8 @@ class HypothesisBank:
         self.anchor = model.get_params().copy()
         self._clear()
         self._last_y = None if y_prev is None else y_prev.copy()
+        self._pre = np.array(self._recent) if self._recent else np.zeros((0, 5))
+        self._q = None
         self._c_est = self._C0.copy()
         self._scores = {}
         self._k = 0
@@ -205,14 +222,19 @@ class HypothesisBank:
         self._M = np.zeros((5, 5))
         self._slides = 0
 
-    def _push(self, y0: np.ndarray, u: float, y1: np.ndarray) -> None:
+    def _push(self, y0: np.ndarray, u: float, y1: np.ndarray) -> bool:
+        """Add a sample to the window (False: it was the event's own, kept for the onset)."""
         w = np.empty(5)
         w[:2] = y0
         w[2] = u
         w[3:] = y1
+        if self._q is None and len(self._pre):
+            self._q = w     # the event's own sample: it may straddle the change, so it is scored apart
+            return False
         self._buf.append(w)
         self._M += np.outer(w, w)
         if len(self._buf) > self.cfg.max_samples:
+            self._pre = np.zeros((0, 5))   # the onset has left the window
             old = self._buf.popleft()
             self._slides += 1
             if self._slides >= self.cfg.max_samples:
@@ -221,22 +243,37 @@ class HypothesisBank:
                 self._slides = 0
             else:
                 self._M -= np.outer(old, old)
+        return True
 
     def window(self) -> WindowStats:
         """The sufficient statistics of the samples in the window now."""
         return WindowStats(self._M.copy(), len(self._buf))
 
+    def _remember(self, y: np.ndarray, u_prev: float, t: int) -> None:
+        """Keep the latest `onset_steps` consecutive samples, whether the bank is open or not."""
+        if self.cfg.onset_steps:
+            seen = self._seen
+            if seen is not None and seen[0] == t - 1:
+                w = np.empty(5)
+                w[:2] = seen[1]
+                w[2] = u_prev
+                w[3:] = y
+                self._recent.append(w)
+            elif seen is not None:
+                self._recent.clear()
+            self._seen = (t, y.copy())
+
     def observe(self, y: np.ndarray, u_prev: float, t: int, t_event: int) -> str:
+        self._remember(y, u_prev, t)
         if not self.open:
             return self.winner
         if t - t_event > self.cfg.window:
             self.open = False
             self._clear()
             return self.winner
-        if self._last_y is not None:
-            self._push(self._last_y, u_prev, y)
+        if self._last_y is not None and self._push(self._last_y, u_prev, y):
+            self._k += 1            # samples into the window (the refit schedule)
         self._last_y = y.copy()
-        self._k += 1
         n = len(self._buf)
         if n >= self.cfg.early_steps and self._k % self.cfg.every == 0:
             self._scores = self.fit(self.window())
@@ -280,18 +317,104 @@ class HypothesisBank:
             W["A"] = _w(_lsq(Sxx[:2, :2], Sx1[:2] - np.outer(S0u, G0)).T, G0)
         if "A+B" in hyps:
             W["A+B"] = _lsq(Sxx, Sx1).T
-        if "C" in hyps:
-            W["C"] = self._wc(self._gauss_newton(Sxx, Sx1))[0]
         names = list(W)
         Ws = np.array([W[k] for k in names])                     # (H, 2, 3)
-        WS = Ws @ Sx1
-        R = S11 - WS - WS.transpose(0, 2, 1) + Ws @ Sxx @ Ws.transpose(0, 2, 1)
-        ll = _loglik_rss2(R, n)
-        pen = 0.5 * np.log(n)
-        out: dict[str, float] = {}
-        for k, v in zip(names, ll.tolist()):
-            out[k] = v - HYPOTHESIS_DOF[k] * pen - (self.cfg.c_prior if k == "C" else 0.0)
+        ll = _loglik_rss2(self._rss(Ws, Sxx, Sx1, S11), n)
+        onset = len(self._pre) > 0 and self._q is not None and st.n == len(self._buf)
+        if onset:   # the change point, marginalised: a uniform prior over its L + 2 places
+            X = self._onset_samples()
+            ell = self._ell(X, W["none"], Ws, Ws, self._rss(Ws, Sxx, Sx1, S11) / n)
+            ll = ll + _logsumexp(ell) - np.log(ell.shape[1])
+        out = {k: v - HYPOTHESIS_DOF[k] * 0.5 * np.log(n) for k, v in zip(names, ll.tolist())}
+        if "C" in hyps:
+            c = self._gauss_newton(Sxx, Sx1)
+            if onset:
+                # each change point j has its own sensor: the window's fit plus one Gauss-Newton step
+                # that also explains the jump at j (j = -1: no jump in sight, the window's fit)
+                cs = np.vstack([c, c + self._jump_steps(c, X, Sxx)])
+                Wc, Wt = self._wc(cs), self._wt(cs)
+                R = self._rss(Wc, Sxx, Sx1, S11)
+                ell = self._ell(X, W["none"], Wc, Wt, R / n)                                # (L+2, L+2)
+                k = np.arange(len(cs))
+                lc = _loglik_rss2(R, n) + ell[k, k]
+                out["C"] = float(_logsumexp(lc[None])[0] - np.log(len(cs)))
+            else:
+                Wc = self._wc(c[None])
+                out["C"] = float(_loglik_rss2(self._rss(Wc, Sxx, Sx1, S11), n)[0])
+            out["C"] -= HYPOTHESIS_DOF["C"] * 0.5 * np.log(n) + self.cfg.c_prior
         return out
+
+    @staticmethod
+    def _rss(Ws: np.ndarray, Sxx: np.ndarray, Sx1: np.ndarray, S11: np.ndarray) -> np.ndarray:
+        """Sum of residual outer products (H, 2, 2) of each [F | G] in Ws over the window."""
+        WS = Ws @ Sx1
+        return S11 - WS - WS.transpose(0, 2, 1) + Ws @ Sxx @ Ws.transpose(0, 2, 1)
+
+    def _onset_samples(self) -> np.ndarray:
+        """(L+1, 5): the samples before the event, then the event's own first sample."""
+        assert self._q is not None
+        return np.vstack([self._pre, self._q[None, :]])
+
+    def _wt(self, cs: np.ndarray) -> np.ndarray:
+        """[F | G] (k, 2, 3) of the step at which the sensor changes to C: y[tau] = C A0 C0^-1 y[tau-1]
+        + C B0 u[tau-1] (the state is continuous; it was still seen through C0)."""
+        C = cs.reshape(-1, 2, 2)
+        return np.concatenate([C @ (self._A0 @ np.linalg.inv(self._C0)), (C @ self._B0)[:, :, None]], axis=2)
+
+    def _jump_steps(self, c: np.ndarray, X: np.ndarray, Sxx: np.ndarray) -> np.ndarray:
+        """(L+1, 4): for each candidate change point j (a row of X), one Gauss-Newton step from the
+        window's sensor fit c on the window's residuals plus the jump residual at j. The jump residual
+        y1 - C v (v = A0 C0^-1 y0 + B0 u) is linear in c, Jacobian -V with V = [[v^T, 0], [0, v^T]]."""
+        h = 1e-6
+        Ws = self._wc(c + _FD_STEPS * h)
+        Ms = (Ws[0] - Ws[1:]) / h
+        JtJ = np.einsum("jab,kab->jk", Ms, Ms @ Sxx)
+        v = X[:, :2] @ (self._A0 @ np.linalg.inv(self._C0)).T + np.outer(X[:, 2], self._B0)   # (L+1, 2)
+        C = c.reshape(2, 2)
+        r = X[:, 3:] - v @ C.T                                                       # (L+1, 2)
+        V = np.zeros((len(X), 2, 4))
+        V[:, 0, :2] = v
+        V[:, 1, 2:] = v
+        lhs = JtJ[None] + np.einsum("iaj,iak->ijk", V, V)
+        rhs = np.einsum("iaj,ia->ij", V, r)
+        with np.errstate(all="ignore"):
+            step = np.linalg.solve(lhs, rhs[:, :, None])[:, :, 0]
+        step[~np.isfinite(step).all(axis=1)] = 0.0
+        return step
+
+    @staticmethod
+    def _ell(X: np.ndarray, W0: np.ndarray, Ws: np.ndarray, Wt: np.ndarray, S: np.ndarray) -> np.ndarray:
+        """Log densities (H, L+2) of the samples around the onset for each change point.
+
+        The window fits above see only samples from after the event, where a sensor change C and an
+        actuator or dynamics change with the same output-space (F, G) are the same model. At the change
+        itself they are not: the true state is continuous, so a sensor change makes y jump at once
+        (`_wt`), while a change of A or B shows only through the next state (its transition is its
+        (F, G): Wt = Ws). For the change point at row j of X (L pre-event samples, then the event's own
+        first sample): the samples before j follow the model at the event, the one at j the
+        hypothesis' transition Wt, the later ones its window fit Ws; column 0 is "before all of them"
+        (the onset is out of sight: every sample at Ws). Densities N(0, S_h), S_h the hypothesis'
+        residual covariance in the window (which starts after the event's own sample)."""
+        H, L = len(Ws), len(X) - 1
+        x, y1 = X[:, :3], X[:, 3:]
+        S = S + 1e-12 * np.eye(2)
+        det = S[:, 0, 0] * S[:, 1, 1] - S[:, 0, 1] * S[:, 1, 0]
+        Si = np.empty_like(S)
+        Si[:, 0, 0], Si[:, 1, 1] = S[:, 1, 1] / det, S[:, 0, 0] / det
+        Si[:, 0, 1] = Si[:, 1, 0] = -0.5 * (S[:, 0, 1] + S[:, 1, 0]) / det
+        const = -0.5 * (np.log(det) + 2 * LOG2PI)
+
+        def logp(W: np.ndarray) -> np.ndarray:      # (H, 2, 3) -> (H, L+1)
+            r = y1[None] - np.einsum("hab,ib->hia", W, x)
+            return const[:, None] - 0.5 * np.einsum("hia,hab,hib->hi", r, Si, r)
+
+        reg, trans = logp(Ws), logp(Wt)
+        old = logp(np.broadcast_to(W0, Ws.shape))
+        c_old = np.concatenate([np.zeros((H, 1)), np.cumsum(old, axis=1)], axis=1)        # sum over i < j
+        c_reg = np.concatenate([np.cumsum(reg[:, ::-1], axis=1)[:, ::-1], np.zeros((H, 1))], axis=1)  # i >= j
+        js = np.arange(L + 1)
+        ell = c_old[:, js] + trans[:, js] + c_reg[:, js + 1]
+        return np.concatenate([c_reg[:, :1], ell], axis=1)
 
     def _wc(self, cs: np.ndarray) -> np.ndarray:
         """[F | G] (k, 2, 3) of the sensor hypothesis for c (k, 4): F = C A0 C^-1, G = C B0."""

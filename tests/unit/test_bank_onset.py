@@ -1,0 +1,85 @@
+"""The onset term of the structural bank: a sensor change makes the output jump at the change (the state
+is continuous), an actuator or dynamics change does not. After the change the two can be the same model
+in output space, so only the onset tells them apart."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from cfdash.core.bank import HypothesisBank, HypothesisConfig
+from cfdash.core.models.linear import LinearModel
+
+A0 = np.array([[0.97, 0.08], [-0.12, 0.96]])
+B0 = np.array([[0.05], [0.10]])
+C0 = np.eye(2)
+T_CHANGE = 60
+
+
+def _model() -> LinearModel:
+    return LinearModel(A0.copy(), B0.copy(), C0.copy(), 1e-4 * np.eye(2), 4e-4 * np.eye(2))
+
+
+def _data(A: np.ndarray, B: np.ndarray, C: np.ndarray, n: int = 260, seed: int = 0):
+    """(A0, B0, C0) before T_CHANGE, (A, B, C) from it: y[t] = C(t) x[t] + v, x[t+1] = A(t) x[t] + B(t) u[t]
+    + w, with an exciting input around an offset (so the state is away from 0 at the change)."""
+    rng = np.random.default_rng(seed)
+    x = np.array([1.0, 0.5])
+    ys, us = [], []
+    for t in range(n):
+        after = t >= T_CHANGE
+        ys.append((C if after else C0) @ x + 0.02 * rng.standard_normal(2))
+        u = float(1.0 + rng.uniform(-1.0, 1.0))
+        us.append(u)
+        x = (A if after else A0) @ x + (B if after else B0)[:, 0] * u + 0.01 * rng.standard_normal(2)
+    return np.array(ys), np.array(us)
+
+
+def _winner(ys: np.ndarray, us: np.ndarray, cfg: HypothesisConfig, lag: int = 2) -> tuple[str, dict[str, float]]:
+    """The bank sees every sample; it opens `lag` steps after the change (as a surprise event would)."""
+    bank = HypothesisBank(cfg)
+    t_open = T_CHANGE + lag
+    for t in range(len(ys)):
+        if t == t_open:
+            bank.start(_model(), ys[t - 1], t)
+        bank.observe(ys[t], us[t - 1] if t else 0.0, t, t_open)
+    return bank.winner, bank.scores()
+
+
+SENSOR_GAIN = (A0, B0, 0.75 * C0)            # the same output-space model as ACTUATOR_GAIN after the change
+ACTUATOR_GAIN = (A0, 0.75 * B0, C0)
+
+
+@pytest.mark.parametrize("seed", range(4))
+@pytest.mark.parametrize("lag", [0, 3, 7])
+def test_a_sensor_gain_is_told_from_an_actuator_gain_by_its_onset(seed: int, lag: int) -> None:
+    cfg = HypothesisConfig()
+    sensor, sc_s = _winner(*_data(*SENSOR_GAIN, seed=seed), cfg, lag)
+    actuator, sc_a = _winner(*_data(*ACTUATOR_GAIN, seed=seed), cfg, lag)
+    assert sensor == "C", sc_s
+    assert actuator in ("gain", "B"), sc_a
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_without_the_onset_the_two_gains_are_the_same_model(seed: int) -> None:
+    cfg = HypothesisConfig(onset_steps=0)
+    sensor, sc_s = _winner(*_data(*SENSOR_GAIN, seed=seed), cfg)
+    assert sensor != "C", sc_s
+    # and the onset is what moves C: the same data, the onset on, C gains at least 10 nats on "gain"
+    _, sc_on = _winner(*_data(*SENSOR_GAIN, seed=seed), HypothesisConfig())
+    assert sc_on["C"] - sc_on["gain"] > sc_s["C"] - sc_s["gain"] + 10.0, (sc_s, sc_on)
+
+
+def test_an_eigenvalue_keeping_dynamics_change_is_not_taken_for_a_sensor() -> None:
+    # A -> T A T^-1 with T B0 = B0 (T = diag(1, 1) + a column that leaves B0's direction alone would do;
+    # here B0 is not an eigenvector, so take T with T B0 = B0 explicitly): after the change the sensor
+    # C = T explains the data exactly (F = T A0 T^-1, G = T B0 = B0); only the onset (no jump) says "A"
+    b = B0[:, 0] / np.linalg.norm(B0)
+    perp = np.array([-b[1], b[0]])
+    T = np.outer(b, b) + 0.6 * np.outer(perp, perp)          # keeps B0, shrinks the orthogonal direction
+    A = T @ A0 @ np.linalg.inv(T)
+    cfg_no_prior = HypothesisConfig(c_prior=0.0)
+    for seed in range(3):
+        winner, sc = _winner(*_data(A, B0, C0, seed=seed), cfg_no_prior)
+        assert winner == "A", sc
+        assert sc["A"] > sc["C"] + 5.0, sc
