@@ -41,7 +41,10 @@ class SafetyConfig:
     harm_rate: float = 0.02       # EWMA rate of the log-likelihood ratio against the starting model (50 steps)
     harm_llr: float = 0.5         # nats per step below which the controller returns to the starting model
     lockup_steps: int = 5         # steps outside the box with |u| at its bound before the recovery plan
-    recovery_horizon: int = 40    # horizon of the recovery plan
+    # horizon of the recovery plan: about the time the plant's slowest mode (|lambda| = 0.97) takes to
+    # settle to 5 % (98 steps). Chosen on tuning/dynamics-reverse-x2-bound-040, seeds 0-1: 40 steps left
+    # the loop locked up (254, 255 violations), 70, 100 and 150 all brought it back (25-28)
+    recovery_horizon: int = 100
 
     def __post_init__(self) -> None:
         if not 0.0 < self.harm_rate <= 1.0:
