@@ -50,6 +50,7 @@ as at 10. The scores equal the stacked-sample fits up to rounding (1e-12 nats), 
 from __future__ import annotations
 
 from collections import deque
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import NamedTuple
 
@@ -63,6 +64,8 @@ HYPOTHESIS_BLOCKS: dict[str, tuple[str, ...]] = {
 }
 #: free numbers of each output-space family (the BIC penalty is k/2 log n)
 HYPOTHESIS_DOF: dict[str, int] = {"none": 0, "gain": 1, "B": 2, "A": 4, "C": 4, "A+B": 6}
+#: the sensor hypothesis' sub-families -> their free numbers (C is their mixture)
+SENSOR_FAMILIES: dict[str, int] = {"full": 4, "uniform": 1, "channel1": 1, "channel2": 1}
 
 
 @dataclass(frozen=True)
@@ -81,6 +84,8 @@ class HypothesisConfig:
     every: int = 5                # refit every this many steps
     gn_iters: int = 3             # Gauss-Newton iterations per refit of the sensor hypothesis
     onset_steps: int = 8          # samples before the event kept for the change point (0: no onset term)
+    # the sub-families of the sensor hypothesis: a general C, a uniform gain, one channel's gain
+    sensor_families: tuple[str, ...] = ("full", "uniform", "channel1", "channel2")
 
     def __post_init__(self) -> None:
         unknown = [h for h in self.hypotheses if h not in HYPOTHESIS_BLOCKS]
@@ -90,6 +95,10 @@ class HypothesisConfig:
         if self.margin < 0 or self.separation < 0 or self.c_prior < 0:
             raise ValueError(f"margin, separation and c_prior must be >= 0, got {self.margin}, "
                              f"{self.separation}, {self.c_prior}")
+        bad = [f for f in self.sensor_families if f not in SENSOR_FAMILIES]
+        if bad or not self.sensor_families:
+            raise ValueError(f"sensor_families must be a non-empty subset of {list(SENSOR_FAMILIES)}, "
+                             f"got {list(self.sensor_families)}")
         if self.onset_steps < 0:
             raise ValueError(f"onset_steps must be >= 0, got {self.onset_steps}")
         if not 1 <= self.early_steps <= self.min_steps <= self.max_samples:
@@ -144,9 +153,6 @@ def _lsq(A: np.ndarray, b: np.ndarray) -> np.ndarray:
     return np.linalg.lstsq(A, b, rcond=None)[0]
 
 
-_FD_STEPS = np.vstack([np.zeros(4), np.eye(4)])
-
-
 class WindowStats(NamedTuple):
     """Sufficient statistics of samples w_i = (y0_i (2), u_i, y1_i (2)): M = sum w w^T (5 x 5) and n."""
 
@@ -175,6 +181,8 @@ class HypothesisBank:
         self._post: tuple[dict[str, float], dict[str, float]] | None = None   # (scores, their posterior)
         self._last_y: np.ndarray | None = None
         self._c_est: np.ndarray | None = None
+        self._theta: dict[str, np.ndarray] = {}        # each sensor sub-family's last fit (warm start)
+        self._family_scores: dict[str, float] = {}
         self._k = 0
         self._A0 = self._C0 = np.eye(2)
         self._B0 = np.zeros(2)
@@ -210,6 +218,7 @@ class HypothesisBank:
         self._pre = np.array(self._recent) if self._recent else np.zeros((0, 5))
         self._q = None
         self._c_est = self._C0.copy()
+        self._theta = {}
         self._scores = {}
         self._k = 0
         if not self.open:
@@ -327,21 +336,30 @@ class HypothesisBank:
             ll = ll + _logsumexp(ell) - np.log(ell.shape[1])
         out = {k: v - HYPOTHESIS_DOF[k] * 0.5 * np.log(n) for k, v in zip(names, ll.tolist())}
         if "C" in hyps:
-            c = self._gauss_newton(Sxx, Sx1)
-            if onset:
-                # each change point j has its own sensor: the window's fit plus one Gauss-Newton step
-                # that also explains the jump at j (j = -1: no jump in sight, the window's fit)
-                cs = np.vstack([c, c + self._jump_steps(c, X, Sxx)])
-                Wc, Wt = self._wc(cs), self._wt(cs)
-                R = self._rss(Wc, Sxx, Sx1, S11)
-                ell = self._ell(X, W["none"], Wc, Wt, R / n)                                # (L+2, L+2)
-                k = np.arange(len(cs))
-                lc = _loglik_rss2(R, n) + ell[k, k]
-                out["C"] = float(_logsumexp(lc[None])[0] - np.log(len(cs)))
-            else:
-                Wc = self._wc(c[None])
-                out["C"] = float(_loglik_rss2(self._rss(Wc, Sxx, Sx1, S11), n)[0])
-            out["C"] -= HYPOTHESIS_DOF["C"] * 0.5 * np.log(n) + self.cfg.c_prior
+            # the sensor hypothesis is a mixture of sub-families (uniform prior over them): a general C,
+            # a uniform gain C = g C0, one channel's gain (row i of C0 times g); each scored by its own
+            # BIC, with the onset marginalised per change point
+            fams = []
+            for fam in self.cfg.sensor_families:
+                th = self._gauss_newton(fam, Sxx, Sx1)
+                d = len(th)
+                if onset:
+                    # each change point j has its own sensor: the window's fit plus one Gauss-Newton
+                    # step that also explains the jump at j (j = -1: no jump in sight, the window's fit)
+                    ths = np.vstack([th, th + self._jump_steps(fam, th, X, Sxx, Sx1)])
+                    Cs = self._sensor(fam, ths)
+                    Wc, Wt = self._wc(Cs), self._wt(Cs)
+                    R = self._rss(Wc, Sxx, Sx1, S11)
+                    ell = self._ell(X, W["none"], Wc, Wt, R / n)                         # (L+2, L+2)
+                    k = np.arange(len(ths))
+                    lc = _loglik_rss2(R, n) + ell[k, k]
+                    sc = float(_logsumexp(lc[None])[0] - np.log(len(ths)))
+                else:
+                    Wc = self._wc(self._sensor(fam, th[None]))
+                    sc = float(_loglik_rss2(self._rss(Wc, Sxx, Sx1, S11), n)[0])
+                fams.append(sc - d * 0.5 * np.log(n))
+            self._family_scores = dict(zip(self.cfg.sensor_families, fams))
+            out["C"] = float(_logsumexp(np.array([fams]))[0] - np.log(len(fams))) - self.cfg.c_prior
         return out
 
     @staticmethod
@@ -361,24 +379,44 @@ class HypothesisBank:
         C = cs.reshape(-1, 2, 2)
         return np.concatenate([C @ (self._A0 @ np.linalg.inv(self._C0)), (C @ self._B0)[:, :, None]], axis=2)
 
-    def _jump_steps(self, c: np.ndarray, X: np.ndarray, Sxx: np.ndarray) -> np.ndarray:
-        """(L+1, 4): for each candidate change point j (a row of X), one Gauss-Newton step from the
-        window's sensor fit c on the window's residuals plus the jump residual at j. The jump residual
-        y1 - C v (v = A0 C0^-1 y0 + B0 u) is linear in c, Jacobian -V with V = [[v^T, 0], [0, v^T]]."""
+    def _sensor(self, fam: str, th: np.ndarray) -> np.ndarray:
+        """The sensor matrices (k, 2, 2) of a sub-family for parameters th (k, d)."""
+        C0 = self._C0
+        if fam == "full":
+            return th.reshape(-1, 2, 2)
+        if fam == "uniform":
+            return th[:, 0, None, None] * C0
+        Cs = np.repeat(C0[None], len(th), axis=0)
+        row = 0 if fam == "channel1" else 1
+        Cs[:, row, :] *= th[:, :1]
+        return Cs
+
+    def _start_theta(self, fam: str) -> np.ndarray:
+        return self._C0.ravel().copy() if fam == "full" else np.ones(1)
+
+    def _jac(self, fam: str, th: np.ndarray, f: Callable[[np.ndarray], np.ndarray]) -> tuple[np.ndarray,
+                                                                                                 np.ndarray]:
+        """f(sensor) at th and the forward differences -d f / d th_j (d, 2, 3), step 1e-6."""
         h = 1e-6
-        Ws = self._wc(c + _FD_STEPS * h)
-        Ms = (Ws[0] - Ws[1:]) / h
+        d = len(th)
+        Ws = f(self._sensor(fam, th + np.vstack([np.zeros(d), np.eye(d)]) * h))
+        return Ws[0], (Ws[0] - Ws[1:]) / h
+
+    def _jump_steps(self, fam: str, th: np.ndarray, X: np.ndarray, Sxx: np.ndarray,
+                    Sx1: np.ndarray) -> np.ndarray:
+        """(L+1, d): for each candidate change point j (a row of X), one Gauss-Newton step from the
+        window's fit th on the window's residuals plus the jump residual at j, y1 - Wt(th) x (`_wt`)."""
+        W, Ms = self._jac(fam, th, self._wc)
         JtJ = np.einsum("jab,kab->jk", Ms, Ms @ Sxx)
-        v = X[:, :2] @ (self._A0 @ np.linalg.inv(self._C0)).T + np.outer(X[:, 2], self._B0)   # (L+1, 2)
-        C = c.reshape(2, 2)
-        r = X[:, 3:] - v @ C.T                                                       # (L+1, 2)
-        V = np.zeros((len(X), 2, 4))
-        V[:, 0, :2] = v
-        V[:, 1, 2:] = v
-        lhs = JtJ[None] + np.einsum("iaj,iak->ijk", V, V)
-        rhs = np.einsum("iaj,ia->ij", V, r)
+        Jtr = np.einsum("jab,ab->j", Ms, Sx1.T - W @ Sxx)
+        Wt, Mt = self._jac(fam, th, self._wt)
+        x, y1 = X[:, :3], X[:, 3:]
+        J = np.einsum("jab,ib->iaj", Mt, x)                # (L+1, 2, d): d r_jump / d th
+        r = y1 - x @ Wt.T                                  # (L+1, 2)
+        lhs = JtJ[None] + np.einsum("iaj,iak->ijk", J, J)
+        rhs = Jtr[None] + np.einsum("iaj,ia->ij", J, r)
         with np.errstate(all="ignore"):
-            step = np.linalg.solve(lhs, rhs[:, :, None])[:, :, 0]
+            step = -np.linalg.solve(lhs, rhs[:, :, None])[:, :, 0]
         step[~np.isfinite(step).all(axis=1)] = 0.0
         return step
 
@@ -417,30 +455,30 @@ class HypothesisBank:
         return np.concatenate([c_reg[:, :1], ell], axis=1)
 
     def _wc(self, cs: np.ndarray) -> np.ndarray:
-        """[F | G] (k, 2, 3) of the sensor hypothesis for c (k, 4): F = C A0 C^-1, G = C B0."""
+        """[F | G] (k, 2, 3) of the sensor hypothesis for C (k, 2, 2) or c (k, 4): F = C A0 C^-1, G = C B0."""
         C = cs.reshape(-1, 2, 2)
         return np.concatenate([C @ self._A0 @ np.linalg.inv(C), (C @ self._B0)[:, :, None]], axis=2)
 
-    def _gauss_newton(self, Sxx: np.ndarray, Sx1: np.ndarray) -> np.ndarray:
-        """Gauss-Newton on c for the residuals r_i = y1_i - W(c) x_i, W = [F(c) | G(c)], x_i = (y0_i, u_i),
-        with the forward-difference Jacobian of W (step 1e-6). J_j x_i = M_j x_i with M_j = -dW/dc_j, so
-        J^T J = [sum(M_j * M_k Sxx)] and J^T r = [sum(M_j * (Sx1^T - W Sxx))]: statistics only."""
-        c = self._c_est.ravel().copy() if self._c_est is not None else self._C0.ravel().copy()
-        h = 1e-6
+    def _gauss_newton(self, fam: str, Sxx: np.ndarray, Sx1: np.ndarray) -> np.ndarray:
+        """Gauss-Newton on a sensor sub-family's parameters th for the residuals r_i = y1_i - W x_i,
+        W = [F | G] of its C(th), x_i = (y0_i, u_i), with the forward-difference Jacobian of W (step
+        1e-6), warm-started from the last refit. J_j x_i = M_j x_i with M_j = -dW/dth_j, so J^T J =
+        [sum(M_j * M_k Sxx)] and J^T r = [sum(M_j * (Sx1^T - W Sxx))]: statistics only."""
+        th = self._theta.get(fam)
+        th = self._start_theta(fam) if th is None else th.copy()
         S1x = Sx1.T
-        steps = _FD_STEPS * h                        # c and its four forward steps
         for _ in range(self.cfg.gn_iters):
-            Ws = self._wc(c + steps)
-            Ms = (Ws[0] - Ws[1:]) / h                # -dW/dc_j (4, 2, 3)
+            W, Ms = self._jac(fam, th, self._wc)
             JtJ = np.einsum("jab,kab->jk", Ms, Ms @ Sxx)
-            Jtr = np.einsum("jab,ab->j", Ms, S1x - Ws[0] @ Sxx)
-            c = c + _lsq(JtJ, -Jtr)
-            c0, c1, c2, c3 = c.tolist()
-            if abs(c0 * c3 - c1 * c2) < 1e-3:   # keep C invertible
-                c = self._C0.ravel().copy()
+            Jtr = np.einsum("jab,ab->j", Ms, S1x - W @ Sxx)
+            th = th + _lsq(JtJ, -Jtr)
+            if abs(np.linalg.det(self._sensor(fam, th[None])[0])) < 1e-3:   # keep C invertible
+                th = self._start_theta(fam)
                 break
-        self._c_est = c.reshape(2, 2)
-        return c
+        self._theta[fam] = th
+        if fam == "full":
+            self._c_est = th.reshape(2, 2)
+        return th
 
     def scores(self) -> dict[str, float]:
         """The latest scores (nats) of the hypotheses, {} before the first fit."""

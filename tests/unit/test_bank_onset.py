@@ -83,3 +83,27 @@ def test_an_eigenvalue_keeping_dynamics_change_is_not_taken_for_a_sensor() -> No
         winner, sc = _winner(*_data(A, B0, C0, seed=seed), cfg_no_prior)
         assert winner == "A", sc
         assert sc["A"] > sc["C"] + 5.0, sc
+
+
+@pytest.mark.parametrize("row, g", [(0, 0.6), (1, 1.3)])
+def test_one_channel_gain_is_fitted_by_its_sub_family(row: int, g: float) -> None:
+    C = C0.copy()
+    C[row] *= g
+    bank_cfg = HypothesisConfig()
+    winner, sc = _winner(*_data(A0, B0, C, seed=1), bank_cfg)
+    assert winner == "C", sc
+    # the same run, inspected: the channel's family found the gain and carries the sensor hypothesis
+    bank = HypothesisBank(bank_cfg)
+    ys, us = _data(A0, B0, C, seed=1)
+    for t in range(len(ys)):
+        if t == T_CHANGE + 2:
+            bank.start(_model(), ys[t - 1], t)
+        bank.observe(ys[t], us[t - 1] if t else 0.0, t, T_CHANGE + 2)
+    fam = f"channel{row + 1}"
+    assert abs(float(bank._theta[fam][0]) - g) < 0.05, bank._theta
+    assert max(bank._family_scores, key=bank._family_scores.get) == fam, bank._family_scores
+
+
+def test_sensor_families_are_validated() -> None:
+    with pytest.raises(ValueError, match="sensor_families"):
+        HypothesisConfig(sensor_families=("full", "diagonal"))

@@ -49,7 +49,8 @@ def _stacked_scores(bank: HypothesisBank, y0, u, y1, c_start) -> dict[str, float
 
 
 def _bank_on(A, C, n, seed=0):
-    cfg = HypothesisConfig(hypotheses=("none", "gain", "B", "A", "C", "A+B"))
+    # the general sensor family alone: the stacked fit below is that family's
+    cfg = HypothesisConfig(hypotheses=("none", "gain", "B", "A", "C", "A+B"), sensor_families=("full",))
     bank = HypothesisBank(cfg)
     bank.start(LinearModel(A0, B0, C0, 1e-4 * np.eye(2), 1e-4 * np.eye(2)), np.zeros(2), 0)
     rng = np.random.default_rng(seed)
@@ -82,9 +83,9 @@ def test_scores_equal_the_stacked_least_squares_fits():
         y0, u, y1 = ys[-m - 1:-1], us[-m:], ys[-m:]
         c_start = bank._c_est.copy()
         want = _stacked_scores(bank, y0, u, y1, c_start)
-        bank._c_est = c_start
+        bank._theta = {"full": c_start.ravel().copy()}
         got = bank.fit(bank.window())
-        bank._c_est = c_start
+        bank._theta = {"full": c_start.ravel().copy()}
         got_arrays = bank.fit(y0, u, y1)
         for k in want:
             assert abs(got[k] - want[k]) < 1e-6, (k, got[k], want[k])
