@@ -243,7 +243,6 @@ class HypothesisBank:
         self._buf.append(w)
         self._M += np.outer(w, w)
         if len(self._buf) > self.cfg.max_samples:
-            self._pre = np.zeros((0, 5))   # the onset has left the window
             old = self._buf.popleft()
             self._slides += 1
             if self._slides >= self.cfg.max_samples:
