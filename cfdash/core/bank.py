@@ -10,7 +10,9 @@ predicts F0 = C0 A0 C0^-1, G0 = C0 B0. The hypotheses and their output-space fam
     gain   -        F = F0,            G = g G0 (g scalar)        1   (loop gain: sensor OR actuator)
     B      B        F = F0,            G free                     2   (actuator gain and routing)
     A      A        F free,            G = G0                     4   (dynamics)
-    C      C        F = C A0 C^-1,     G = C B0,  C free          4   (sensor)
+    C      C        F = C A0 C^-1,     G = C B0                   4|1 (sensor: a mixture of sub-families,
+                                                                       C general, C = g C0, or one row of C0
+                                                                       times g)
     A+B    A, B     F free,            G free                     6   (optional: dynamics and actuator)
 
 Equivalences (exact for a linear model, whatever the data): a sensor change commuting with A0
@@ -21,15 +23,22 @@ the eigenvalues (a similarity transform of A0) is also a C change. B+C and A+C a
 separately. The paper's obs-drift change C0 + dC nearly commutes with A1 (F moves by 0.008, G by 0.028),
 so it is nearly an actuator change in output space, and so is a sensor rotation.
 
-How the ambiguities are resolved, by what a wrong choice costs (measured on the tuning suite):
+These equivalences hold after the change. At the change they do not: the true state is continuous, so a
+sensor change makes y jump at once while a change of A or B shows only through the next state. The
+onset term (`_ell`) scores the samples around the event with the change point marginalised, and is what
+tells an abrupt sensor change from an actuator or dynamics change with the same (F, G) after it
+(docs/reorganisation.md has the numbers). Where no onset is seen (a gradual drift, a change at x = 0)
+the ties below decide.
+
+How the remaining ambiguities are resolved, by what a wrong choice costs (measured on the tuning suite):
 - "gain" wins where G only scales (parsimony: 1 number). Its two explanations ask for opposite
   corrections (an actuator gain: keep x = C^-1 y and re-learn B; a sensor gain: rescale the estimate),
   so the controller keeps its model and reports the diagnosis: adapting B under a sensor gain made the
   loop track y more precisely and x worse (harm 1.11 on sensor-gain-075), adapting C under an actuator
   gain rescales the estimate (harm 2 to 3); keeping the model gives the nominal's behaviour in both.
 - C starts `c_prior` = 8 nats behind (posterior odds of e^8 needed): a wrong C rescales the state
-  estimate, a wrong A or B where the sensor changed behaves like the nominal model. With 0 nats the
-  bank took an eigenvalue-keeping dynamics change for a sensor change (x1 RMSE 0.25, A: 0.17).
+  estimate, a wrong A or B where the sensor changed behaves like the nominal model. The onset of an
+  abrupt sensor change pays it easily; 0 and 3 nats raised false sensor alarms on the tuning part.
 - Between nested families that fit equally, the smaller wins by its smaller penalty (parsimony).
 
 Scores: each hypothesis is fitted by least squares (C by Gauss-Newton) and scored by its Gaussian
@@ -219,6 +228,7 @@ class HypothesisBank:
         self._q = None
         self._c_est = self._C0.copy()
         self._theta = {}
+        self._family_scores = {}
         self._scores = {}
         self._k = 0
         if not self.open:
