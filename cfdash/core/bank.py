@@ -13,14 +13,17 @@ predicts F0 = C0 A0 C0^-1, G0 = C0 B0. The hypotheses and their output-space fam
     C      C        F = C A0 C^-1,     G = C B0                   4|1 (sensor: a mixture of sub-families,
                                                                        C general, C = g C0, or one row of C0
                                                                        times g)
+    B+C    B, C     F = C A0 C^-1,     G free                     3   (a uniform or one-channel sensor
+                                                                       gain with an actuator change)
     A+B    A, B     F free,            G free                     6   (optional: dynamics and actuator)
 
 Equivalences (exact for a linear model, whatever the data): a sensor change commuting with A0
 (C = a I + b A0) leaves F = F0 and moves G anywhere in R^2, so B is nested in C, and a uniform sensor
 gain C = g I is the same output-space model as an actuator gain B = g B0 ("gain"); "B+C" spans the same
-family as C (F on the similarity orbit of F0, any G), "A+C" the same as A+B; and an A change that keeps
-the eigenvalues (a similarity transform of A0) is also a C change. B+C and A+C are therefore not scored
-separately. The paper's obs-drift change C0 + dC nearly commutes with A1 (F moves by 0.008, G by 0.028),
+family as C (F on the similarity orbit of F0, any G) after the change, but not at the onset (`B+C` is
+scored, with its sensor restricted to a uniform or one-channel gain: 3 numbers), "A+C" the same as A+B
+(not scored); and an A change that keeps the eigenvalues (a similarity transform of A0) is also a C
+change after the change. The paper's obs-drift change C0 + dC nearly commutes with A1 (F moves by 0.008, G by 0.028),
 so it is nearly an actuator change in output space, and so is a sensor rotation.
 
 These equivalences hold after the change. At the change they do not: the true state is continuous, so a
@@ -69,10 +72,10 @@ from .models.base import LOG2PI, LatentModel
 
 #: hypothesis -> the model blocks it adapts
 HYPOTHESIS_BLOCKS: dict[str, tuple[str, ...]] = {
-    "none": (), "gain": (), "B": ("B",), "A": ("A",), "C": ("C",), "A+B": ("A", "B"),
+    "none": (), "gain": (), "B": ("B",), "A": ("A",), "C": ("C",), "A+B": ("A", "B"), "B+C": ("B", "C"),
 }
 #: free numbers of each output-space family (the BIC penalty is k/2 log n)
-HYPOTHESIS_DOF: dict[str, int] = {"none": 0, "gain": 1, "B": 2, "A": 4, "C": 4, "A+B": 6}
+HYPOTHESIS_DOF: dict[str, int] = {"none": 0, "gain": 1, "B": 2, "A": 4, "C": 4, "A+B": 6, "B+C": 3}
 #: the sensor hypothesis' sub-families -> their free numbers (C is their mixture)
 SENSOR_FAMILIES: dict[str, int] = {"full": 4, "uniform": 1, "channel1": 1, "channel2": 1}
 
@@ -81,7 +84,7 @@ SENSOR_FAMILIES: dict[str, int] = {"full": 4, "uniform": 1, "channel1": 1, "chan
 class HypothesisConfig:
     """Competing structural explanations of a surprise, compared by windowed BIC."""
 
-    hypotheses: tuple[str, ...] = ("none", "gain", "B", "A", "C")
+    hypotheses: tuple[str, ...] = ("none", "gain", "B", "A", "C", "B+C")
     c_prior: float = 8.0          # nats the sensor hypothesis starts behind (module doc)
     margin: float = 2.0           # nats a hypothesis must gain over the current winner (Bayes factor e^2) ...
     separation: float = 2.0       # ... and over every rival hypothesis (else: ambiguous, keep the winner)
@@ -344,32 +347,55 @@ class HypothesisBank:
             ell = self._ell(X, W["none"], Ws, Ws, self._rss(Ws, Sxx, Sx1, S11) / n)
             ll = ll + _logsumexp(ell) - np.log(ell.shape[1])
         out = {k: v - HYPOTHESIS_DOF[k] * 0.5 * np.log(n) for k, v in zip(names, ll.tolist())}
-        if "C" in hyps:
-            # the sensor hypothesis is a mixture of sub-families (uniform prior over them): a general C,
-            # a uniform gain C = g C0, one channel's gain (row i of C0 times g); each scored by its own
-            # BIC, with the onset marginalised per change point
-            fams = []
-            for fam in self.cfg.sensor_families:
-                th = self._gauss_newton(fam, Sxx, Sx1)
-                d = len(th)
-                if onset:
-                    # each change point j has its own sensor: the window's fit plus one Gauss-Newton
-                    # step that also explains the jump at j (j = -1: no jump in sight, the window's fit)
-                    ths = np.vstack([th, th + self._jump_steps(fam, th, X, Sxx, Sx1)])
-                    Cs = self._sensor(fam, ths)
-                    Wc, Wt = self._wc(Cs), self._wt(Cs)
-                    R = self._rss(Wc, Sxx, Sx1, S11)
-                    ell = self._ell(X, W["none"], Wc, Wt, R / n)                         # (L+2, L+2)
-                    k = np.arange(len(ths))
-                    lc = _loglik_rss2(R, n) + ell[k, k]
-                    sc = float(_logsumexp(lc[None])[0] - np.log(len(ths)))
-                else:
-                    Wc = self._wc(self._sensor(fam, th[None]))
-                    sc = float(_loglik_rss2(self._rss(Wc, Sxx, Sx1, S11), n)[0])
-                fams.append(sc - d * 0.5 * np.log(n))
-            self._family_scores = dict(zip(self.cfg.sensor_families, fams))
-            out["C"] = float(_logsumexp(np.array([fams]))[0] - np.log(len(fams))) - self.cfg.c_prior
+        if "C" in hyps or "B+C" in hyps:
+            # the sensor hypotheses are mixtures of sub-families (uniform prior over them): for C a general
+            # C, a uniform gain C = g C0, one channel's gain (row i of C0 times g), with G = C B0; for B+C
+            # a uniform or one-channel gain with G free (an actuator change at the same time); each scored
+            # by its own BIC, with the onset marginalised per change point
+            ctx = (X if onset else None, W["none"], Sxx, Sx1, S11, n)
+            for hyp, fams, free_g in (("C", self.cfg.sensor_families, False),
+                                      ("B+C", tuple(f for f in self.cfg.sensor_families if f != "full"), True)):
+                if hyp not in hyps or not fams:
+                    continue
+                sc = np.array([self._sensor_score(fam, free_g, *ctx) for fam in fams])
+                if hyp == "C":
+                    self._family_scores = dict(zip(fams, sc.tolist()))
+                out[hyp] = float(_logsumexp(sc[None])[0] - np.log(len(sc))) - self.cfg.c_prior
         return out
+
+    def _sensor_score(self, fam: str, free_g: bool, X: np.ndarray | None, W0: np.ndarray, Sxx: np.ndarray,
+                      Sx1: np.ndarray, S11: np.ndarray, n: int) -> float:
+        """BIC score of one sensor sub-family (G = C B0, or G free), the onset marginalised if X is given."""
+        f = self._wcg(Sx1, Sxx) if free_g else self._wc
+        th = self._gauss_newton(fam, Sxx, Sx1, f, ("B+C:" if free_g else "") + fam)
+        d = len(th) + (2 if free_g else 0)
+        if X is not None:
+            # each change point j has its own sensor: the window's fit plus one Gauss-Newton step that
+            # also explains the jump at j (j = -1: no jump in sight, the window's fit)
+            ths = np.vstack([th, th + self._jump_steps(fam, th, X, Sxx, Sx1, f)])
+            Cs = self._sensor(fam, ths)
+            Wc, Wt = f(Cs), self._wt(Cs)
+            R = self._rss(Wc, Sxx, Sx1, S11)
+            ell = self._ell(X, W0, Wc, Wt, R / n)                                  # (L+2, L+2)
+            k = np.arange(len(ths))
+            lc = _loglik_rss2(R, n) + ell[k, k]
+            sc = float(_logsumexp(lc[None])[0] - np.log(len(ths)))
+        else:
+            Wc = f(self._sensor(fam, th[None]))
+            sc = float(_loglik_rss2(self._rss(Wc, Sxx, Sx1, S11), n)[0])
+        return sc - d * 0.5 * np.log(n)
+
+    def _wcg(self, Sx1: np.ndarray, Sxx: np.ndarray) -> Callable[[np.ndarray], np.ndarray]:
+        """[F | G] for C (k, 2, 2) with F = C A0 C^-1 and G its least-squares fit given F (profiled):
+        G = (sum u y1 - F sum u y0) / sum u^2."""
+        S0u, S1u, Suu = Sxx[:2, 2], Sx1[2], max(float(Sxx[2, 2]), 1e-12)
+
+        def f(cs: np.ndarray) -> np.ndarray:
+            C = cs.reshape(-1, 2, 2)
+            F = C @ self._A0 @ np.linalg.inv(C)
+            G = (S1u[None, :] - F @ S0u) / Suu
+            return np.concatenate([F, G[:, :, None]], axis=2)
+        return f
 
     @staticmethod
     def _rss(Ws: np.ndarray, Sxx: np.ndarray, Sx1: np.ndarray, S11: np.ndarray) -> np.ndarray:
@@ -412,10 +438,10 @@ class HypothesisBank:
         return Ws[0], (Ws[0] - Ws[1:]) / h
 
     def _jump_steps(self, fam: str, th: np.ndarray, X: np.ndarray, Sxx: np.ndarray,
-                    Sx1: np.ndarray) -> np.ndarray:
+                    Sx1: np.ndarray, f: Callable[[np.ndarray], np.ndarray]) -> np.ndarray:
         """(L+1, d): for each candidate change point j (a row of X), one Gauss-Newton step from the
         window's fit th on the window's residuals plus the jump residual at j, y1 - Wt(th) x (`_wt`)."""
-        W, Ms = self._jac(fam, th, self._wc)
+        W, Ms = self._jac(fam, th, f)
         JtJ = np.einsum("jab,kab->jk", Ms, Ms @ Sxx)
         Jtr = np.einsum("jab,ab->j", Ms, Sx1.T - W @ Sxx)
         Wt, Mt = self._jac(fam, th, self._wt)
@@ -424,8 +450,11 @@ class HypothesisBank:
         r = y1 - x @ Wt.T                                  # (L+1, 2)
         lhs = JtJ[None] + np.einsum("iaj,iak->ijk", J, J)
         rhs = Jtr[None] + np.einsum("iaj,ia->ij", J, r)
-        with np.errstate(all="ignore"):
-            step = -np.linalg.solve(lhs, rhs[:, :, None])[:, :, 0]
+        try:
+            with np.errstate(all="ignore"):
+                step = -np.linalg.solve(lhs, rhs[:, :, None])[:, :, 0]
+        except np.linalg.LinAlgError:    # a singular system (no excitation): minimum-norm steps
+            step = -np.array([np.linalg.lstsq(a, b, rcond=None)[0] for a, b in zip(lhs, rhs)])
         step[~np.isfinite(step).all(axis=1)] = 0.0
         return step
 
@@ -468,24 +497,27 @@ class HypothesisBank:
         C = cs.reshape(-1, 2, 2)
         return np.concatenate([C @ self._A0 @ np.linalg.inv(C), (C @ self._B0)[:, :, None]], axis=2)
 
-    def _gauss_newton(self, fam: str, Sxx: np.ndarray, Sx1: np.ndarray) -> np.ndarray:
+    def _gauss_newton(self, fam: str, Sxx: np.ndarray, Sx1: np.ndarray,
+                      f: Callable[[np.ndarray], np.ndarray] | None = None, key: str | None = None) -> np.ndarray:
         """Gauss-Newton on a sensor sub-family's parameters th for the residuals r_i = y1_i - W x_i,
         W = [F | G] of its C(th), x_i = (y0_i, u_i), with the forward-difference Jacobian of W (step
         1e-6), warm-started from the last refit. J_j x_i = M_j x_i with M_j = -dW/dth_j, so J^T J =
         [sum(M_j * M_k Sxx)] and J^T r = [sum(M_j * (Sx1^T - W Sxx))]: statistics only."""
-        th = self._theta.get(fam)
+        f = self._wc if f is None else f
+        key = fam if key is None else key
+        th = self._theta.get(key)
         th = self._start_theta(fam) if th is None else th.copy()
         S1x = Sx1.T
         for _ in range(self.cfg.gn_iters):
-            W, Ms = self._jac(fam, th, self._wc)
+            W, Ms = self._jac(fam, th, f)
             JtJ = np.einsum("jab,kab->jk", Ms, Ms @ Sxx)
             Jtr = np.einsum("jab,ab->j", Ms, S1x - W @ Sxx)
             th = th + _lsq(JtJ, -Jtr)
             if abs(np.linalg.det(self._sensor(fam, th[None])[0])) < 1e-3:   # keep C invertible
                 th = self._start_theta(fam)
                 break
-        self._theta[fam] = th
-        if fam == "full":
+        self._theta[key] = th
+        if key == "full":
             self._c_est = th.reshape(2, 2)
         return th
 

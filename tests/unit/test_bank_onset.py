@@ -107,3 +107,16 @@ def test_one_channel_gain_is_fitted_by_its_sub_family(row: int, g: float) -> Non
 def test_sensor_families_are_validated() -> None:
     with pytest.raises(ValueError, match="sensor_families"):
         HypothesisConfig(sensor_families=("full", "diagonal"))
+
+
+def test_a_sensor_and_an_actuator_change_together_are_b_plus_c() -> None:
+    # one channel's gain and the actuator at the same step: after the change the general C explains
+    # the data alone (any G through the part of C that commutes with A0); the onset says which C
+    C = C0.copy()
+    C[1] *= 0.5
+    for seed in range(3):
+        winner, sc = _winner(*_data(A0, 0.6 * B0, C, seed=seed), HypothesisConfig())
+        assert winner == "B+C", sc
+    # and a sensor change alone stays C
+    winner, sc = _winner(*_data(A0, B0, C, seed=0), HypothesisConfig())
+    assert winner == "C", sc
