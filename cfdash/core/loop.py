@@ -10,6 +10,7 @@ One step:  y = plant.observe();  out = controller.step(t, y, ref);  record;  pla
 
 from __future__ import annotations
 
+import gc
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass, replace
 from typing import Any
@@ -23,6 +24,7 @@ from .records import Bounds, Plan, StepRecord
 from .scenario import Scenario, Shift
 
 Sink = Callable[[StepRecord], Any]
+GC_EVERY = 16384   # steps between the young-generation passes of a run (see `ClosedLoop.run`)
 
 
 class ClosedLoop:
@@ -73,40 +75,70 @@ class ClosedLoop:
 
     def step(self) -> StepRecord:
         """Advance one step; returns the step record."""
+        rec = self._advance(True)
+        assert rec is not None
+        return rec
+
+    def _advance(self, record: bool) -> StepRecord | None:
+        """One step; the record is built only when `record` or a sink takes it (`run` without sinks
+        keeps the metrics alone: the same plant, controller and metrics, no record)."""
         t = self.t
-        y = self.plant.observe()
-        xl = self.plant.x.tolist()
+        plant = self.plant
+        y = plant.observe()
+        xl = plant.x.tolist()
         r_now, ref = self._reference(t)
         out = self.ctrl.step(t, y, ref)
         u = out.u
         # a diverged (non-finite) state is outside every bound (Python floats: the same comparisons)
         viol = bool(not all(abs(v) <= m for v, m in zip(xl, self._x_max)) or abs(u) > self._u_max + 1e-9)
-        self.metrics.add(t=t, x=xl, u=u, r=r_now, cfi=out.cfi, drift=out.drift, surprise=out.surprise.raw,
-                         violation=viol, qp_ok=out.qp_ok, step_us=out.timing.total_us)
-        b = out.belief
-        beta1 = out.beta[0].tolist()
-        plan = Plan(out.x_plan.tolist(), out.u_plan.tolist(), out.beta.tolist()) if self.plan_in_record else None
-        rec = StepRecord(
-            t=t, x=xl, y=y.tolist(), r=r_now, u=float(u),
-            z_mean=b.mean.tolist(), z_cov=b.cov.tolist(), x_hat=out.x_hat.tolist(),
-            surprise=float(out.surprise.raw), surprise_norm=float(out.surprise.norm),
-            surprise_smoothed=float(out.surprise.smoothed),
-            alpha=float(out.alpha), eta=float(out.eta), cfi=float(out.cfi), drift=float(out.drift),
-            delta_norm=float(out.delta_norm), hypothesis=out.hypothesis, hypothesis_scores=out.hypothesis_scores,
-            beta=beta1,
-            bounds=Bounds(self._x_max, self._u_max, [m - b for m, b in zip(self._x_max, beta1)]),
-            violation=viol, qp_status=out.qp_status, qp_iters=out.qp_iters, fallback=out.fallback,
-            timing=out.timing, plan=plan)
-        self.plant.step(u)
+        timing = out.timing
+        surprise = out.surprise
+        self.metrics.add(t=t, x=xl, u=u, r=r_now, cfi=out.cfi, drift=out.drift, surprise=surprise.raw,
+                         violation=viol, qp_ok=out.qp_ok, step_us=timing.total_us)
+        sinks = self.sinks
+        rec = None
+        if record or sinks:
+            b = out.belief
+            beta = out.beta
+            beta1 = beta[0].tolist()
+            xm = self._x_max
+            plan = Plan(out.x_plan.tolist(), out.u_plan.tolist(), beta.tolist()) if self.plan_in_record else None
+            rec = StepRecord(
+                t=t, x=xl, y=y.tolist(), r=r_now, u=float(u),
+                z_mean=b.mean.tolist(), z_cov=b.cov.tolist(), x_hat=out.x_hat.tolist(),
+                surprise=float(surprise.raw), surprise_norm=float(surprise.norm),
+                surprise_smoothed=float(surprise.smoothed),
+                alpha=float(out.alpha), eta=float(out.eta), cfi=float(out.cfi), drift=float(out.drift),
+                delta_norm=float(out.delta_norm), hypothesis=out.hypothesis, hypothesis_scores=out.hypothesis_scores,
+                beta=beta1,
+                bounds=Bounds(xm, self._u_max, [m - b for m, b in zip(xm, beta1)]),
+                violation=viol, qp_status=out.qp_status, qp_iters=out.qp_iters, fallback=out.fallback,
+                timing=timing, plan=plan)
+        plant.step(u)
         self.t += 1
-        for s in self.sinks:
+        for s in sinks:
             s(rec)
         return rec
 
     def run(self, steps: int | None = None) -> RunResult:
         """Step to the end of the scenario (or `steps` more steps) and return the metrics."""
-        for _ in range(self.scenario.steps - self.t if steps is None else steps):
-            self.step()
+        adv = self._advance
+        n = self.scenario.steps - self.t if steps is None else steps
+        # The loop itself makes no reference cycles (checked in tests/unit/test_speed_loop.py), so the
+        # cyclic collector has nothing to find in it; left on, it walks each step's new records again
+        # and again (3-10 % of a run's wall time). Paused for the run, with a young-generation pass every
+        # GC_EVERY steps in case a sink makes cycles; restored (and nothing else changed) at the end.
+        paused = gc.isenabled()
+        if paused:
+            gc.disable()
+        try:
+            for i in range(1, n + 1):
+                adv(False)
+                if paused and i % GC_EVERY == 0:
+                    gc.collect(0)
+        finally:
+            if paused:
+                gc.enable()
         return RunResult(self.scenario.name, self.controller_name, self.model_family, self.seed, self.t,
                          self.metrics.compute())
 

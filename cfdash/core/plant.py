@@ -74,13 +74,20 @@ class ShiftSchedule:
         self._final.append(final)
 
     def at(self, target: str, t: int) -> np.ndarray:
+        return self._at(target, t, True)
+
+    def at_view(self, target: str, t: int) -> np.ndarray:
+        """`at` without the defensive copy of a held value (read-only: the plant's own products)."""
+        return self._at(target, t, False)
+
+    def _at(self, target: str, t: int, copy: bool) -> np.ndarray:
         n = len(self.shifts)
         if n > 8 and t % 64 == 0:
             self._refold(target, t)
         fold = self._fold.get(target)
         h = self._held.get(target)
         if h is not None and h[0] <= t < h[1] and h[2] == n and h[3] is fold:
-            return h[4].copy()
+            return h[4].copy() if copy else h[4]
         m = self._value(target, t, n)
         # the same arithmetic gives the same value until a shift of this target starts, while every
         # started one is a step (kappa = 1), and while the fold in use stays the one used here
@@ -93,7 +100,9 @@ class ShiftSchedule:
                     until = t + 1
                     break
         if until > t + 1:
-            self._held[target] = (t, until, n, fold, m.copy())
+            held = m.copy()
+            held.setflags(write=False)
+            self._held[target] = (t, until, n, fold, held)
         return m
 
 
@@ -118,15 +127,16 @@ class Plant:
 
     def observe(self) -> np.ndarray:
         """y[t] = C(t) x[t] + v[t]."""
-        C = self.schedule.at("C", self.t)
+        C = self.schedule.at_view("C", self.t)
         return np.dot(C, self.x) + self.scenario.sigma_v * self.rng.standard_normal(2)
 
     def step(self, u: float) -> None:
         """Advance x[t] -> x[t+1] with input u[t]."""
         sc = self.scenario
-        A = self.schedule.at("A", self.t)
-        B = self.schedule.at("B", self.t)
-        nl = np.array([sc.rho * np.tanh(self.x[0]), 0.0])
+        sch, t, x = self.schedule, self.t, self.x
+        A = sch.at_view("A", t)
+        B = sch.at_view("B", t)
+        nl = np.array([sc.rho * np.tanh(x[0]), 0.0])
         w = sc.sigma_w * self.rng.standard_normal(2)
-        self.x = np.dot(A, self.x) + B[:, 0] * u + nl + w
+        self.x = np.dot(A, x) + B[:, 0] * u + nl + w
         self.t += 1
