@@ -37,6 +37,12 @@ import numpy as np
 
 from .base import LOG2PI, Along, Belief, GradInfo, LatentModel, gauss_logpdf
 
+_dot = np.dot   # == `@` on 1-D/2-D operands (the same BLAS call)
+_F64 = np.float64
+try:   # the ufunc np.clip calls, without its Python-level argument handling (numpy >= 2 layout)
+    _clip = np._core.umath.clip  # type: ignore[attr-defined]
+except AttributeError:  # pragma: no cover - another numpy layout
+    _clip = np.clip
 LV_MIN = math.log(1e-7)
 LV_MAX = math.log(1.0)
 
@@ -52,12 +58,22 @@ def _diag(v: np.ndarray) -> np.ndarray:
 class _Point:
     """One head evaluated at one point: mean (dm,), var (dm,), Jm = d mean / d a (dm, din),
     J (2 dm, din) = d [mean; lv] / d a before clamping, live (dm,) = lv not clamped, h2 (H,) and
-    M = d h2 / d a (H, din)."""
+    M = d h2 / d a (H, din). `live` is computed on first use (only the full gradient reads it)."""
 
-    __slots__ = ("mean", "var", "Jm", "J", "live", "h2", "M")
+    __slots__ = ("mean", "var", "Jm", "J", "_lv", "_live", "h2", "M")
 
-    def __init__(self, mean, var, Jm, J, live, h2, M):
-        self.mean, self.var, self.Jm, self.J, self.live, self.h2, self.M = mean, var, Jm, J, live, h2, M
+    def __init__(self, mean, var, Jm, J, lv, h2, M):
+        self.mean, self.var, self.Jm, self.J, self._lv, self.h2, self.M = mean, var, Jm, J, lv, h2, M
+        self._live = None
+
+    @property
+    def live(self) -> np.ndarray:
+        if self._live is None:
+            lv = self._lv
+            live = (lv > LV_MIN) & (lv < LV_MAX)
+            live.setflags(write=False)
+            self._live = live
+        return self._live
 
     @property
     def Jlv(self) -> np.ndarray:
@@ -104,14 +120,18 @@ class _Head:
         if X is not None:
             return X
         din = self.din
-        a1 = self.W1 @ a + self.b1
-        m1 = a1 > 0.0
-        a2 = self.W2 @ (a1 * m1) + self.b2
-        m2 = a2 > 0.0
+        # the arithmetic of W1 a + b1, relu, W2 h1 + b2, relu, diag(m2) W2 diag(m1) W1 (the same BLAS
+        # calls and products: a {0, 1} mask as floats multiplies as the boolean one does), fewer temporaries
+        a1 = _dot(self.W1, a)
+        a1 += self.b1
+        m1 = (a1 > 0.0).astype(_F64)
+        a2 = _dot(self.W2, a1 * m1)
+        a2 += self.b2
+        m2 = (a2 > 0.0).astype(_F64)
         X = self._X0.copy()                     # [[., I], [., .]]
         X[:din, 0] = a
-        X[din:, 0] = a2 * m2
-        X[din:, 1:] = m2[:, None] * (self.W2 @ (m1[:, None] * self.W1))
+        np.multiply(a2, m2, out=X[din:, 0])
+        np.multiply(m2[:, None], _dot(self.W2, m1[:, None] * self.W1), out=X[din:, 1:])
         X.setflags(write=False)
         if len(self._memo) > 256:
             self._memo.clear()
@@ -130,12 +150,11 @@ class _Head:
         R = self._Wa @ X
         out = R[:, 0] + self.b3
         lv = out[dm:]
-        live = (lv > LV_MIN) & (lv < LV_MAX)
-        var = np.exp(np.minimum(np.maximum(lv, LV_MIN), LV_MAX))
+        var = np.exp(_clip(lv, LV_MIN, LV_MAX))   # == exp(minimum(maximum(lv, LV_MIN), LV_MAX))
         R.setflags(write=False)
         out.setflags(write=False)
         var.setflags(write=False)
-        pt = _Point(out[:dm], var, R[:dm, 1:], R[:, 1:], live, X[din:, 0], X[din:, 1:])
+        pt = _Point(out[:dm], var, R[:dm, 1:], R[:, 1:], lv, X[din:, 0], X[din:, 1:])
         if len(self._points) > 64:
             self._points = {}
         self._points[key] = pt
@@ -149,15 +168,22 @@ class _Head:
     def batch(self, a: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """a (n, din) -> mean (n, dm), var (n, dm), Jm (n, dm, din)."""
         dm = self.dm
-        a1 = a @ self.W1.T + self.b1
-        m1 = a1 > 0.0
-        a2 = (a1 * m1) @ self.W2.T + self.b2
-        m2 = a2 > 0.0
-        out = (a2 * m2) @ self.W3.T + self.b3
+        # the products of the plain form (in comments), with {0, 1} float masks and in-place sums
+        a1 = a @ self.W1.T                      # a1 = a @ W1.T + b1
+        a1 += self.b1
+        m1 = (a1 > 0.0).astype(_F64)
+        a2 = (a1 * m1) @ self.W2.T              # a2 = relu(a1) @ W2.T + b2
+        a2 += self.b2
+        m2 = (a2 > 0.0).astype(_F64)
+        out = (a2 * m2) @ self.W3.T             # out = relu(a2) @ W3.T + b3
+        out += self.b3
         # Jm_k = K + W3m diag(m2_k) W2 diag(m1_k) W1, batched over the n points
-        J = ((self.W3[:dm][None] * m2[:, None, :]) @ self.W2 * m1[:, None, :]) @ self.W1
-        var = np.exp(np.minimum(np.maximum(out[:, dm:], LV_MIN), LV_MAX))
-        return a @ self.K.T + out[:, :dm], var, self.K[None] + J
+        T = (self.W3[:dm][None] * m2[:, None, :]) @ self.W2
+        T *= m1[:, None, :]
+        J = T @ self.W1
+        J += self.K[None]                       # == K[None] + J (the same sums, one order: commutative)
+        var = np.exp(_clip(out[:, dm:], LV_MIN, LV_MAX))
+        return a @ self.K.T + out[:, :dm], var, J
 
 
 def _logpdf2(e: np.ndarray, S: np.ndarray) -> tuple[float, np.ndarray, np.ndarray]:
@@ -257,7 +283,7 @@ class DeepModel(LatentModel):
         # Q at these points for process_cov; keys = each row's bytes (a is C-contiguous: slices of one buffer)
         buf, w = a.tobytes(), 8 * (nz + 1)
         self._qcache.update(zip([buf[i:i + w] for i in range(0, len(buf), w)], var))
-        return Along([(A[k], B[k], c[k]) for k in range(n)], A=A, B=B, c=c, qvar=var, at=(zs, us))
+        return Along(zip(A, B, c), A=A, B=B, c=c, qvar=var, at=(zs, us))   # items: views A[k], B[k], c[k]
 
     def decoders_along(self, zs):
         zs = np.asarray(zs, float)
@@ -266,7 +292,7 @@ class DeepModel(LatentModel):
         n, d = var.shape
         Rx = np.zeros((n, d, d))
         Rx[:, np.arange(d), np.arange(d)] = var     # _diag(var[k]) for every k at once
-        return Along([(Jm[k], e[k], Rx[k]) for k in range(n)], D=Jm, e=e, rxvar=var)
+        return Along(zip(Jm, e, Rx), D=Jm, e=e, rxvar=var)   # items: views Jm[k], e[k], Rx[k]
 
     def initial_belief(self) -> Belief:
         """The latent point that decodes to the origin (Newton on the decoder), covariance 0.01 I."""
