@@ -186,6 +186,7 @@ class BMPC:
                      "D": np.stack([posA[self._slots["Dhi"]], posA[self._slots["Dlo"]]]),  # (2, N, nx, nz)
                      "Pz": posP[self._slots["Pz"]]}
         self._Ax = self.slotvalA[self.permA]
+        self._pz_now = self.slotvalP[self._slots["Pz"]]   # the cost's z-block values OSQP has (a copy)
         self._Px = self.slotvalP[self.permP]
         # views of the bound vectors by block (rows of the dynamics, of the upper and the lower bound)
         self._beq_l = self.l[:N * nz].reshape(N, nz)
@@ -278,12 +279,14 @@ class BMPC:
             QD = np.einsum("ij,kjz->kiz", self.Qx, Ds)
             H = 2.0 * np.einsum("kiz,kiw->kzw", Ds, QD)
             vals = H[:, self.triu[0], self.triu[1]]
-            D_changed = not np.array_equal(self.slotvalP[self._slots["Pz"]], vals)
+            # == not np.array_equal(self.slotvalP[self._slots["Pz"]], vals), against a copy of those slots
+            D_changed = not bool((self._pz_now == vals).all())
         np.subtract(self.x_max - beta, es, out=self._hi)
         np.subtract(-self.x_max + beta, es, out=self._lo)
         if D_changed:
             self.slotvalP[self._slots["Pz"]] = vals
             self._Px[pos["Pz"]] = vals
+            self._pz_now = vals
         w = es - r
         qd = self._qd_diag if constant_decoder else None
         if qd is not None:

@@ -116,8 +116,9 @@ class ClosedLoop:
                 timing=timing, plan=plan)
         plant.step(u)
         self.t += 1
-        for s in sinks:
-            s(rec)
+        if rec is not None:
+            for s in sinks:
+                s(rec)
         return rec
 
     def run(self, steps: int | None = None) -> RunResult:

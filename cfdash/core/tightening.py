@@ -82,13 +82,27 @@ def _propagate_ti(Sigma0: np.ndarray, A: np.ndarray, Q: np.ndarray, N: int) -> n
     return P
 
 
+def _propagate_into(Sigma0: np.ndarray, As: np.ndarray, Qs: Sequence[np.ndarray] | np.ndarray) -> np.ndarray:
+    """np.array(propagate_cov(Sigma0, As, Qs)) for a stacked As (N, n, n), written into one array (the same
+    products: np.dot into `out` is the same BLAS call)."""
+    N = len(As)
+    P = np.empty((N,) + Sigma0.shape)
+    S = Sigma0
+    for k in range(N):
+        A, Pk = As[k], P[k]
+        np.dot(np.dot(A, S), A.T, out=Pk)
+        np.add(Pk, Qs[k], out=Pk)
+        S = Pk
+    return P
+
+
 def _decoded_variances(D: np.ndarray, P: np.ndarray, Rx: np.ndarray) -> np.ndarray:
     """diag(D P_k D^T) + diag(Rx) for a constant decoder. D = I (the linear family): the einsum's sum
     for entry i has the single nonzero term P_kii (the others are 0 * P, exactly 0 for finite P), so
     the diagonal is the same number."""
     n = D.shape[0]
     if D.shape == P.shape[1:] and D.tobytes() == _eye_bytes(n) and np.isfinite(P).all():
-        return P[:, np.arange(n), np.arange(n)] + np.diag(Rx)
+        return np.diagonal(P, 0, 1, 2) + np.diag(Rx)   # P[:, i, i] for each i (a view, the same numbers)
     return np.einsum("ij,kjl,il->ki", D, P, D) + np.diag(Rx)
 
 
@@ -124,7 +138,7 @@ def plan_variances(model: LatentModel, cov0: np.ndarray, trans: list, decs: list
                     memo[key] = pv
                 return pv
             return _decoded_variances(D, _propagate_ti(cov0, A, Q, N), Rx)
-        covs = propagate_cov(cov0, [A] * N, [Q] * N)
+        P = np.array(propagate_cov(cov0, [A] * N, [Q] * N))
     else:
         at = getattr(trans, "at", None)
         qvar = getattr(trans, "qvar", None)
@@ -132,13 +146,15 @@ def plan_variances(model: LatentModel, cov0: np.ndarray, trans: list, decs: list
             # the model evaluated Q at these very points with the transitions (`Along`): diag(qvar[k])
             nz = qvar.shape[1]
             Qd = np.zeros((N, nz, nz))
-            Qd[:, np.arange(nz), np.arange(nz)] = qvar
+            Qd.reshape(N, nz * nz)[:, ::nz + 1] = qvar
             Qs: Sequence[np.ndarray] | np.ndarray = Qd
         else:
             Qs = [model.process_cov(zs[k], float(us[k])) for k in range(N)]
         As = getattr(trans, "A", None)
-        covs = propagate_cov(cov0, As if As is not None else [tr[0] for tr in trans], Qs)
-    P = np.array(covs)
+        if As is not None and len(As) == N and len(Qs) == N:
+            P = _propagate_into(cov0, As, Qs)
+        else:
+            P = np.array(propagate_cov(cov0, As if As is not None else [tr[0] for tr in trans], Qs))
     if model.constant_decoder:
         D, _, Rx = decs[0]
         return np.einsum("ij,kjl,il->ki", D, P, D) + np.diag(Rx)

@@ -1,0 +1,92 @@
+"""The deep model's and the tightening's speed paths (issue 14) give the plain formulations' numbers, bit for bit."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from cfdash.core import get_scenario
+from cfdash.core.models.deep import LV_MAX, LV_MIN
+from cfdash.core.registry import make_loop
+from cfdash.core.tightening import plan_variances, propagate_cov
+
+RNG = np.random.default_rng(14)
+
+
+@pytest.fixture(scope="module")
+def deep():
+    from cfdash.training.cache import pretrained_deep
+
+    return pretrained_deep(get_scenario("abrupt"))
+
+
+def _plain_point(h, a):
+    """The head at a as first written: masks as booleans, `@`, minimum(maximum()), K[None] + J."""
+    a1 = h.W1 @ a + h.b1
+    m1 = a1 > 0.0
+    a2 = h.W2 @ (a1 * m1) + h.b2
+    m2 = a2 > 0.0
+    X = np.zeros((h.din + h.H, 1 + h.din))
+    X[:h.din, 1:] = np.eye(h.din)
+    X[:h.din, 0] = a
+    X[h.din:, 0] = a2 * m2
+    X[h.din:, 1:] = m2[:, None] * (h.W2 @ (m1[:, None] * h.W1))
+    R = h._Wa @ X
+    out = R[:, 0] + h.b3
+    lv = out[h.dm:]
+    return out[:h.dm], np.exp(np.minimum(np.maximum(lv, LV_MIN), LV_MAX)), R[:h.dm, 1:], (lv > LV_MIN) & (lv < LV_MAX)
+
+
+def _plain_batch(h, a):
+    dm = h.dm
+    a1 = a @ h.W1.T + h.b1
+    m1 = a1 > 0.0
+    a2 = (a1 * m1) @ h.W2.T + h.b2
+    m2 = a2 > 0.0
+    out = (a2 * m2) @ h.W3.T + h.b3
+    J = ((h.W3[:dm][None] * m2[:, None, :]) @ h.W2 * m1[:, None, :]) @ h.W1
+    var = np.exp(np.minimum(np.maximum(out[:, dm:], LV_MIN), LV_MAX))
+    return a @ h.K.T + out[:, :dm], var, h.K[None] + J
+
+
+def _same(x, y):
+    return all(np.asarray(a).tobytes() == np.asarray(b).tobytes() for a, b in zip(x, y, strict=True))
+
+
+def test_points_and_batches_equal_the_plain_mlp(deep):
+    for _ in range(300):
+        s = RNG.choice([0.01, 1.0, 10.0])
+        a = RNG.standard_normal((10, 3)) * s
+        for h, x in ((deep.f, a), (deep.o, a[:, :2]), (deep.d, a[:, :2])):
+            assert _same(h.batch(x), _plain_batch(h, x))
+            p = h.point(np.ascontiguousarray(x[0]))
+            assert _same((p.mean, p.var, p.Jm, p.live), _plain_point(h, np.ascontiguousarray(x[0])))
+
+
+def test_along_items_are_the_stacked_numbers(deep):
+    zs, us = RNG.standard_normal((10, 2)), RNG.standard_normal(10)
+    tr, de = deep.transitions_along(zs, us, 0), deep.decoders_along(zs)
+    assert len(tr) == len(de) == 10
+    for k, ((A, B, c), (D, e, Rx)) in enumerate(zip(tr, de, strict=True)):
+        assert _same((A, B, c, D, e, Rx), (tr.A[k], tr.B[k], tr.c[k], de.D[k], de.e[k], np.diag(de.rxvar[k])))
+
+
+def test_stacked_plan_variances_equal_the_list_form(deep):
+    for _ in range(200):
+        zs, us = RNG.standard_normal((10, 2)), RNG.standard_normal(10)
+        M = RNG.standard_normal((2, 2))
+        cov0 = M @ M.T
+        tr, de = deep.transitions_along(zs, us, 0), deep.decoders_along(zs)
+        got = plan_variances(deep, cov0, tr, de, zs, us)
+        P = np.array(propagate_cov(cov0, [t[0] for t in tr], [np.diag(q) for q in tr.qvar]))
+        want = np.einsum("kij,kjl,kil->ki", np.array([d[0] for d in de]), P,
+                         np.array([d[0] for d in de])) + np.array([np.diag(d[2]) for d in de])
+        assert got.tobytes() == want.tobytes()
+
+
+def test_bmpc_cost_mirror_follows_the_slots():
+    loop = make_loop(get_scenario("abrupt").with_steps(60), "cf", "deep", 1)
+    for _ in range(60):
+        loop.step()
+        mpc = loop.ctrl.mpc
+        assert np.array_equal(mpc._pz_now, mpc.slotvalP[mpc._slots["Pz"]])
