@@ -31,6 +31,7 @@ from __future__ import annotations
 import argparse
 import base64
 import contextlib
+import gc
 import hashlib
 import json
 import os
@@ -228,6 +229,9 @@ class Journal:
 
 def _local_worker(conn: Any, table: dict | None) -> None:
     """A local pool process: one job at a time from `conn` until None or the driver goes away."""
+    # what the process inherited (or imported at start) lives as long as it does: out of the cyclic
+    # collector's walks (which would also touch, and so copy, every page shared with the driver)
+    gc.freeze()
     worker_init()
     sys.stdout = sys.stderr  # a stray print in a run must not land in a --json stdout
     install_shared(table)

@@ -90,3 +90,25 @@ def test_bmpc_cost_mirror_follows_the_slots():
         loop.step()
         mpc = loop.ctrl.mpc
         assert np.array_equal(mpc._pz_now, mpc.slotvalP[mpc._slots["Pz"]])
+
+
+def test_skip_sensitivities_equal_the_general_partials(deep):
+    from cfdash.core.models.base import Belief
+
+    for _ in range(50):
+        b = Belief(RNG.standard_normal(2), 0.01 * np.eye(2))
+        u = float(RNG.standard_normal())
+        zp, dzp, dod, A, C = deep.sensitivities(b, u)
+        rf = deep.f.point(deep._za(b.mean, u))
+        want = deep._dtheta(b.mean, u, rf.mean, rf, deep.o.point(rf.mean))
+        assert _same((dzp, dod), (want[0], want[2])) and zp is rf.mean
+
+
+def test_linear_fit_is_shared_by_the_same_base_plant():
+    from cfdash.core.models.linear import fit_linear, pretrained_linear, simulate_nominal
+
+    sc = get_scenario("abrupt")
+    want = fit_linear(simulate_nominal(sc))
+    for other in (sc, sc.with_steps(77), get_scenario("obs-drift")):
+        got = pretrained_linear(other)
+        assert all(getattr(got, k).tobytes() == getattr(want, k).tobytes() for k in "ABCQR")

@@ -386,7 +386,19 @@ class DeepModel(LatentModel):
         rf = self.f.point(self._za(mu, u))
         zp = rf.mean
         ro = self.o.point(zp)
-        dzp, _, dod, _ = self._dtheta(mu, u, zp, rf, ro)
+        if self.adapt == "skip":
+            # the two of `_dtheta`'s four this needs, the same entries (d A and d C are not built)
+            nz, ny, p = self.nz, self.ny, self._p
+            dzp = np.zeros((nz, p))
+            dod = np.zeros((ny, p))
+            for i in range(nz):
+                dzp[i, i * nz:(i + 1) * nz] = mu
+                dzp[i, nz * nz + i] = u
+            off = nz * nz + nz
+            for i in range(ny):
+                dod[i, off + i * nz:off + (i + 1) * nz] = zp
+        else:
+            dzp, _, dod, _ = self._dtheta(mu, u, zp, rf, ro)
         return zp, dzp, dod, rf.Jm[:, :self.nz], ro.Jm
 
     def structural_matrices(self, region: str = "fit") -> tuple[np.ndarray, np.ndarray, np.ndarray]:

@@ -190,9 +190,15 @@ def _pretrained(key: tuple, scenario_json: str) -> LinearModel:
 
 
 def pretrained_linear(scenario: Scenario) -> LinearModel:
-    """The pre-trained model for a scenario's base plant (cached; a fresh copy each call)."""
+    """The pre-trained model for a scenario's base plant (cached; a fresh copy each call).
+
+    The fit reads only the base plant and u_max (`simulate_nominal`), so the same plant under another
+    name, length, reference or shifts reuses it (the same numbers; `simulate(..., steps=n)` no longer refits)."""
     import json
 
+    key = scenario.plant_key() + (scenario.u_max,)
     d = scenario.to_dict()
     d["shifts"] = []  # the model never sees data from after a shift
-    return _pretrained(scenario.plant_key() + (scenario.u_max,), json.dumps(d)).clone()  # type: ignore[return-value]
+    # the name, length and reference as fixed stand-ins: they do not reach the fit
+    d.update(name="base-plant", steps=1, reference={"kind": "constant", "value": 0.0})
+    return _pretrained(key, json.dumps(d)).clone()  # type: ignore[return-value]
