@@ -29,6 +29,20 @@ try:   # the ufunc np.clip calls, without its Python-level argument handling (nu
 except AttributeError:  # pragma: no cover - another numpy layout
     _clip = np.clip
 _OK = (osqp.SolverStatus.OSQP_SOLVED, osqp.SolverStatus.OSQP_SOLVED_INACCURATE)
+_ALGEBRA: list[dict] = []
+
+
+def _algebra_kw() -> dict:
+    """{"algebra": OSQP's default algebra}, looked up once per process: `osqp.OSQP()` otherwise tries to
+    import each optional algebra (cuda, mkl) on every construction, about 0.3 ms of failed imports."""
+    if not _ALGEBRA:
+        try:
+            from osqp.interface import default_algebra
+
+            _ALGEBRA.append({"algebra": default_algebra()})
+        except (ImportError, RuntimeError):   # another osqp layout: let OSQP() choose each time
+            _ALGEBRA.append({})
+    return _ALGEBRA[0]
 
 
 @dataclass(frozen=True)
@@ -70,11 +84,14 @@ class _Pattern:
 
     def add(self, r0: int, c0: int, nr: int, nc: int) -> np.ndarray:
         """Reserve a dense nr x nc block; returns its slot ids (nr, nc)."""
-        ids = np.arange(len(self.rows), len(self.rows) + nr * nc).reshape(nr, nc)
-        for i in range(nr):
-            for j in range(nc):
-                self.rows.append(r0 + i)
-                self.cols.append(c0 + j)
+        n0 = len(self.rows)
+        if nr == 1 and nc == 1:
+            self.rows.append(r0)
+            self.cols.append(c0)
+            return np.array([[n0]])
+        ids = np.arange(n0, n0 + nr * nc).reshape(nr, nc)
+        self.rows.extend([r0 + i for i in range(nr) for _ in range(nc)])   # row-major, as ids
+        self.cols.extend([c0 + j for _ in range(nr) for j in range(nc)])
         return ids
 
     def finish(self) -> tuple[sp.csc_matrix, np.ndarray]:
@@ -170,7 +187,7 @@ class BMPC:
             "Dhi": np.array(self.slot_Dhi), "Dlo": np.array(self.slot_Dlo),  # (N, nx, nz)
             "Pz": np.array(self.slot_Pz)[:, self.triu[0], self.triu[1]],   # (N, nz(nz+1)/2)
         }
-        self.prob = osqp.OSQP()
+        self.prob = osqp.OSQP(**_algebra_kw())
         self.prob.setup(Pmat, self.q, Amat, self.l, self.u, eps_abs=cfg.eps, eps_rel=cfg.eps,
                         max_iter=cfg.max_iter, warm_starting=True, polishing=False, verbose=False)
         self.prev_z: np.ndarray | None = None
