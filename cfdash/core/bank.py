@@ -303,13 +303,18 @@ class HypothesisBank:
 
     def decide(self, sc: dict[str, float], current: str, n: int) -> str:
         """Switch to the best-scoring hypothesis when it beats the current winner by `margin` and every
-        other rival by `separation` (x4 before `min_steps` samples); else keep the current one."""
+        other rival by `separation` (x4 before `min_steps` samples; rivals that adapt a superset of its
+        blocks do not count); else keep the current one."""
         best = max(sc, key=lambda k: sc[k])
         cur = current if current in sc else "none"
         need = 1.0 if n >= self.cfg.min_steps else 4.0
         if best == cur or sc[best] <= sc[cur] + need * self.cfg.margin:
             return current
-        rivals = [v for k, v in sc.items() if k not in (best, cur, "none")]
+        # a rival that adapts a superset of best's blocks (B+C against C, B against gain) is not another
+        # explanation but the same one with more free numbers: BIC has weighed it already
+        mine = set(HYPOTHESIS_BLOCKS[best])
+        rivals = [v for k, v in sc.items()
+                  if k not in (best, cur, "none") and not mine < set(HYPOTHESIS_BLOCKS[k])]
         if rivals and sc[best] <= max(rivals) + need * self.cfg.separation:
             return current
         return best
