@@ -94,7 +94,8 @@ class HypothesisConfig:
     restart_surprise: float = 25.0  # a normalised surprise this large restarts an open bank
     max_samples: int = 300        # the fit uses at most the latest this many samples
     every: int = 5                # refit every this many steps
-    gn_iters: int = 3             # Gauss-Newton iterations per refit of the sensor hypothesis
+    gn_iters: int = 3             # Gauss-Newton iterations at the first fit of a sensor sub-family ...
+    warm_iters: int = 1           # ... and at each later refit (warm-started from the last one)
     onset_steps: int = 8          # samples before the event kept for the change point (0: no onset term)
     # the sub-families of the sensor hypothesis: a general C, a uniform gain, one channel's gain
     sensor_families: tuple[str, ...] = ("full", "uniform", "channel1", "channel2")
@@ -358,15 +359,84 @@ class HypothesisBank:
             # a uniform or one-channel gain with G free (an actuator change at the same time); each scored
             # by its own BIC, with the onset marginalised per change point
             ctx = (X if onset else None, W["none"], Sxx, Sx1, S11, n)
-            for hyp, fams, free_g in (("C", self.cfg.sensor_families, False),
-                                      ("B+C", tuple(f for f in self.cfg.sensor_families if f != "full"), True)):
+            gains = tuple(f for f in self.cfg.sensor_families if f != "full")
+            pairs = [(f, False) for f in gains if "C" in hyps] + [(f, True) for f in gains if "B+C" in hyps]
+            fam_sc = dict(zip(pairs, self._gain_scores(pairs, *ctx).tolist())) if pairs else {}
+            if "full" in self.cfg.sensor_families and "C" in hyps:
+                fam_sc[("full", False)] = self._sensor_score("full", False, *ctx)
+            for hyp, free_g in (("C", False), ("B+C", True)):
+                fams = [f for f in self.cfg.sensor_families if (f, free_g) in fam_sc]
                 if hyp not in hyps or not fams:
                     continue
-                sc = np.array([self._sensor_score(fam, free_g, *ctx) for fam in fams])
+                sc = np.array([fam_sc[(f, free_g)] for f in fams])
                 if hyp == "C":
                     self._family_scores = dict(zip(fams, sc.tolist()))
                 out[hyp] = float(_logsumexp(sc[None])[0] - np.log(len(sc))) - self.cfg.c_prior
         return out
+
+    def _gain_scores(self, pairs: list[tuple[str, bool]], X: np.ndarray | None, W0: np.ndarray,
+                     Sxx: np.ndarray, Sx1: np.ndarray, S11: np.ndarray, n: int) -> np.ndarray:
+        """`_sensor_score` of the one-number sub-families (a uniform or one channel's gain, with G = C B0
+        or G free), all at once: the same Gauss-Newton, jump steps and onset as there, batched."""
+        K = len(pairs)
+        C0, A0, B0 = self._C0, self._A0, self._B0
+        rows = np.array([[1.0, 1.0] if f == "uniform" else [1.0, 0.0] if f == "channel1" else [0.0, 1.0]
+                         for f, _ in pairs])                     # which rows of C0 the gain scales
+        free = np.array([g for _, g in pairs])
+        S0u, S1u, Suu = Sxx[:2, 2], Sx1[2], max(float(Sxx[2, 2]), 1e-12)
+        S1x = Sx1.T
+        h = 1e-6
+
+        def sensors(th: np.ndarray, r: np.ndarray) -> np.ndarray:    # th (m,), r (m, 2) -> (m, 2, 2)
+            return (1.0 + r * (th[:, None] - 1.0))[:, :, None] * C0[None]
+
+        def wof(Cs: np.ndarray, fr: np.ndarray) -> np.ndarray:       # [F | G] (m, 2, 3)
+            F = Cs @ A0 @ np.linalg.inv(Cs)
+            G = np.where(fr[:, None], (S1u[None, :] - F @ S0u) / Suu, Cs @ B0)
+            return np.concatenate([F, G[:, :, None]], axis=2)
+
+        def jac(th: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+            Cs = sensors(np.concatenate([th, th + h]), np.vstack([rows, rows]))
+            W = wof(Cs, np.concatenate([free, free]))
+            return Cs[:K], W[:K], (W[:K] - W[K:]) / h
+
+        keys = [("B+C:" if g else "") + f for f, g in pairs]
+        known = [self._theta.get(k) for k in keys]
+        th = np.array([1.0 if v is None else float(v[0]) for v in known])
+        for _ in range(self.cfg.gn_iters if any(v is None for v in known) else self.cfg.warm_iters):
+            _, W, Ms = jac(th)
+            JtJ = np.einsum("kab,kab->k", Ms, Ms @ Sxx)
+            Jtr = np.einsum("kab,kab->k", Ms, S1x[None] - W @ Sxx)
+            with np.errstate(all="ignore"):
+                th = th - np.where(JtJ > 0, Jtr / JtJ, 0.0)
+            th[~(np.isfinite(th) & (np.abs(th) > 1e-3))] = 1.0     # keep C invertible
+        for k, v in zip(keys, th.tolist()):
+            self._theta[k] = np.array([v])
+        pen = (1.0 + 2.0 * free) * 0.5 * np.log(n)
+        if X is None:
+            Cs, W, _ = jac(th)
+            return _loglik_rss2(self._rss(W, Sxx, Sx1, S11), n) - pen
+        # the jump steps: one Gauss-Newton step per change point j on the window plus the jump at j
+        Cs, W, Ms = jac(th)
+        JtJ = np.einsum("kab,kab->k", Ms, Ms @ Sxx)
+        Jtr = np.einsum("kab,kab->k", Ms, S1x[None] - W @ Sxx)
+        Wt = self._wt(Cs)
+        Mt = (Wt - self._wt(sensors(th + h, rows))) / h
+        x, y1 = X[:, :3], X[:, 3:]
+        J = np.einsum("kab,ib->kia", Mt, x)                                     # (K, L+1, 2)
+        r = y1[None] - np.einsum("kab,ib->kia", Wt, x)
+        with np.errstate(all="ignore"):
+            step = -(Jtr[:, None] + (J * r).sum(axis=2)) / (JtJ[:, None] + (J * J).sum(axis=2))
+        step[~np.isfinite(step)] = 0.0
+        ths = np.concatenate([th[:, None], th[:, None] + step], axis=1)         # (K, L+2)
+        m = ths.shape[1]
+        Cs = sensors(ths.ravel(), np.repeat(rows, m, axis=0))
+        Wc, Wt = wof(Cs, np.repeat(free, m)), self._wt(Cs)
+        R = self._rss(Wc, Sxx, Sx1, S11)
+        ell = self._ell(X, W0, Wc, Wt, R / n)                                   # (K m, m)
+        idx = np.arange(K * m)
+        lc = (_loglik_rss2(R, n) + ell[idx, idx % m]).reshape(K, m)
+        return _logsumexp(lc) - np.log(m) - pen
 
     def _sensor_score(self, fam: str, free_g: bool, X: np.ndarray | None, W0: np.ndarray, Sxx: np.ndarray,
                       Sx1: np.ndarray, S11: np.ndarray, n: int) -> float:
@@ -506,14 +576,16 @@ class HypothesisBank:
                       f: Callable[[np.ndarray], np.ndarray] | None = None, key: str | None = None) -> np.ndarray:
         """Gauss-Newton on a sensor sub-family's parameters th for the residuals r_i = y1_i - W x_i,
         W = [F | G] of its C(th), x_i = (y0_i, u_i), with the forward-difference Jacobian of W (step
-        1e-6), warm-started from the last refit. J_j x_i = M_j x_i with M_j = -dW/dth_j, so J^T J =
+        1e-6), warm-started from the last refit (`warm_iters` iterations then: the window moves by
+        `every` samples between refits, so one step keeps up). J_j x_i = M_j x_i with M_j = -dW/dth_j, so J^T J =
         [sum(M_j * M_k Sxx)] and J^T r = [sum(M_j * (Sx1^T - W Sxx))]: statistics only."""
         f = self._wc if f is None else f
         key = fam if key is None else key
         th = self._theta.get(key)
+        iters = self.cfg.gn_iters if th is None else self.cfg.warm_iters
         th = self._start_theta(fam) if th is None else th.copy()
         S1x = Sx1.T
-        for _ in range(self.cfg.gn_iters):
+        for _ in range(iters):
             W, Ms = self._jac(fam, th, f)
             JtJ = np.einsum("jab,kab->jk", Ms, Ms @ Sxx)
             Jtr = np.einsum("jab,ab->j", Ms, S1x - W @ Sxx)

@@ -120,3 +120,28 @@ def test_a_sensor_and_an_actuator_change_together_are_b_plus_c() -> None:
     # and a sensor change alone stays C
     winner, sc = _winner(*_data(A0, B0, C, seed=0), HypothesisConfig())
     assert winner == "C", sc
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_the_batched_gain_families_score_as_one_at_a_time(seed: int) -> None:
+    C = C0.copy()
+    C[1] *= 0.7
+    ys, us = _data(A0, 0.8 * B0, C, seed=seed)
+    bank = HypothesisBank(HypothesisConfig())
+    for t in range(T_CHANGE + 40):
+        if t == T_CHANGE + 2:
+            bank.start(_model(), ys[t - 1], t)
+        bank.observe(ys[t], us[t - 1] if t else 0.0, t, T_CHANGE + 2)
+    st = bank.window()
+    M, n = st.M, st.n
+    Sxx, Sx1, S11 = M[:3, :3], M[:3, 3:], M[3:, 3:]
+    A, B, Cm = bank._A0, bank._B0, bank._C0
+    W0 = np.hstack([Cm @ A @ np.linalg.inv(Cm), (Cm @ B)[:, None]])
+    X = bank._onset_samples()
+    pairs = [(f, g) for g in (False, True) for f in ("uniform", "channel1", "channel2")]
+    theta = {k: v.copy() for k, v in bank._theta.items()}
+    batched = bank._gain_scores(pairs, X, W0, Sxx, Sx1, S11, n)
+    for (f, g), got in zip(pairs, batched):
+        bank._theta = {k: v.copy() for k, v in theta.items()}
+        want = bank._sensor_score(f, g, X, W0, Sxx, Sx1, S11, n)
+        assert abs(got - want) < 1e-6, (f, g, got, want)

@@ -36,7 +36,7 @@ def _stacked_scores(bank: HypothesisBank, y0, u, y1, c_start) -> dict[str, float
         return (y1 - y0 @ (Cc @ A @ np.linalg.inv(Cc)).T - np.outer(u, Cc @ B)).ravel()
 
     c = c_start.ravel().copy()
-    for _ in range(bank.cfg.gn_iters):
+    for _ in range(bank.cfg.warm_iters):   # the bank's refit is warm-started (c_start)
         r = res(c)
         J = np.empty((len(r), 4))
         for i in range(4):
