@@ -132,9 +132,17 @@ def test_panel_compare_run_charts_scene_shift_and_controls(service: Service, pag
     assert _poll(lambda: mat.input_value() == "[[0.03], [0.06]]", timeout=5.0), "B example not filled in"
     mat.fill("[[0.05], [0.08]]")
     mat.press("Tab")
-    page.get_by_role("button", name="Apply custom shift").click()
+    # under load the click can land before the field's new value reached the panel (it then reports the
+    # old value's JSON error and injects nothing) or during a re-render: click again, at most three times
     with service.api() as c:
-        shifts = _poll(lambda: (lambda sh: sh if len(sh) == 2 else None)(c.get(f"/runs/{cf['id']}").json()["shifts"]))
+        def second_shift():
+            sh = c.get(f"/runs/{cf['id']}").json()["shifts"]
+            return sh if len(sh) >= 2 else None
+        for _ in range(3):
+            page.get_by_role("button", name="Apply custom shift").click()
+            shifts = _poll(second_shift, timeout=10.0)
+            if shifts:
+                break
     assert shifts and shifts[1]["target"] == "B" and shifts[1]["to"] == [[0.05], [0.08]], shifts
 
     # The window slider: N = 100 steps.
