@@ -62,7 +62,7 @@ as at 10. The scores equal the stacked-sample fits up to rounding (1e-12 nats), 
 from __future__ import annotations
 
 from collections import deque
-from collections.abc import Callable
+from collections.abc import Callable, Generator
 from dataclasses import dataclass
 from typing import NamedTuple
 
@@ -196,6 +196,8 @@ class HypothesisBank:
         self._c_est: np.ndarray | None = None
         self._theta: dict[str, np.ndarray] = {}        # each sensor sub-family's last fit (warm start)
         self._family_scores: dict[str, float] = {}
+        # a refit in progress: its parts and the window size it was taken at (`_fit_parts`)
+        self._job: tuple[Generator[None, None, dict[str, float]], int] | None = None
         self._k = 0
         self._A0 = self._C0 = np.eye(2)
         self._B0 = np.zeros(2)
@@ -241,6 +243,7 @@ class HypothesisBank:
         self.opened_at.append(t)
 
     def _clear(self) -> None:
+        self._job = None
         self._buf = deque()
         self._M = np.zeros((5, 5))
         self._slides = 0
@@ -297,9 +300,22 @@ class HypothesisBank:
             self._k += 1            # samples into the window (the refit schedule)
         self._last_y = y.copy()
         n = len(self._buf)
-        if n >= self.cfg.early_steps and self._k % self.cfg.every == 0:
-            self._scores = self.fit(self.window())
-            self.winner = self.decide(self._scores, self.winner, n)
+        if self._job is None and n >= self.cfg.early_steps and self._k % self.cfg.every == 0:
+            if self.winner == "none":
+                # until the first decision after an event (the urgent one): at once
+                self._scores = self.fit(self.window())
+                self.winner = self.decide(self._scores, self.winner, n)
+                return self.winner
+            self._job = (self._fit_parts(self.window()), n)
+        if self._job is not None:
+            job, n_fit = self._job
+            try:
+                next(job)
+            except StopIteration as done:
+                self._job = None
+                if done.value:
+                    self._scores = done.value
+                    self.winner = self.decide(self._scores, self.winner, n_fit)
         return self.winner
 
     def decide(self, sc: dict[str, float], current: str, n: int) -> str:
@@ -325,6 +341,19 @@ class HypothesisBank:
         """Score (nats: log-likelihood - BIC penalty + log prior) of each hypothesis on y1 ~ F y0 + G u,
         from the samples (y0 (n, 2), u (n,), y1 (n, 2)) or from their `WindowStats`."""
         st = y0 if isinstance(y0, WindowStats) else WindowStats.of(y0, u, y1)  # type: ignore[arg-type]
+        job = self._fit_parts(st)
+        while True:
+            try:
+                next(job)
+            except StopIteration as done:
+                return done.value
+
+    def _fit_parts(self, st: WindowStats) -> Generator[None, None, dict[str, float]]:
+        """`fit` in four parts (the other hypotheses, the general sensor, the one-number sensor families of
+        C, those of B+C), yielding between them: once the bank has decided something, `observe` runs one
+        part a step, so a refit's cost is spread over the steps before the next one (its decision lands
+        three steps after the window it is taken on; until the first decision, the urgent one, refits run
+        at once). Everything it reads is fixed at its first part."""
         M, n = st.M, st.n
         Sxx, Sx1, S11 = M[:3, :3], M[:3, 3:], M[3:, 3:]     # x = (y0, u): regressors; y1: targets
         S0u, S1u, Suu = M[:2, 2], M[3:, 2], float(M[2, 2])
@@ -353,6 +382,7 @@ class HypothesisBank:
             ell = self._ell(X, W["none"], Ws, Ws, self._rss(Ws, Sxx, Sx1, S11) / n)
             ll = ll + _logsumexp(ell) - np.log(ell.shape[1])
         out = {k: v - HYPOTHESIS_DOF[k] * 0.5 * np.log(n) for k, v in zip(names, ll.tolist())}
+        theta = self._theta
         if "C" in hyps or "B+C" in hyps:
             # the sensor hypotheses are mixtures of sub-families (uniform prior over them): for C a general
             # C, a uniform gain C = g C0, one channel's gain (row i of C0 times g), with G = C B0; for B+C
@@ -360,10 +390,17 @@ class HypothesisBank:
             # by its own BIC, with the onset marginalised per change point
             ctx = (X if onset else None, W["none"], Sxx, Sx1, S11, n)
             gains = tuple(f for f in self.cfg.sensor_families if f != "full")
-            pairs = [(f, False) for f in gains if "C" in hyps] + [(f, True) for f in gains if "B+C" in hyps]
-            fam_sc = dict(zip(pairs, self._gain_scores(pairs, *ctx).tolist())) if pairs else {}
+            fam_sc: dict[tuple[str, bool], float] = {}
             if "full" in self.cfg.sensor_families and "C" in hyps:
+                yield
                 fam_sc[("full", False)] = self._sensor_score("full", False, *ctx)
+            for hyp, free_g in (("C", False), ("B+C", True)):
+                pairs = [(f, free_g) for f in gains if hyp in hyps]
+                if pairs:
+                    yield
+                    fam_sc.update(zip(pairs, self._gain_scores(pairs, *ctx).tolist()))
+            if self._theta is not theta:    # the bank restarted meanwhile: these fits are stale
+                return {}
             for hyp, free_g in (("C", False), ("B+C", True)):
                 fams = [f for f in self.cfg.sensor_families if (f, free_g) in fam_sc]
                 if hyp not in hyps or not fams:

@@ -87,7 +87,12 @@ def _scripted(script, min_steps=30):
     bank = HypothesisBank(cfg)
     bank.start(_model(), np.zeros(2), 0)
     scores = {}
-    bank.fit = lambda *data: dict(scores)
+
+    def parts(st):      # a refit with no parts: its scores land at once
+        return dict(scores)
+        yield
+
+    bank._fit_parts = parts
     t = 0
     out = []
     for n, sc in script:

@@ -145,3 +145,38 @@ def test_the_batched_gain_families_score_as_one_at_a_time(seed: int) -> None:
         bank._theta = {k: v.copy() for k, v in theta.items()}
         want = bank._sensor_score(f, g, X, W0, Sxx, Sx1, S11, n)
         assert abs(got - want) < 1e-6, (f, g, got, want)
+
+
+def test_a_refit_is_spread_over_steps_and_lands_the_whole_fit() -> None:
+    # observe() runs one part of a refit a step; the scores that land equal fit() on the window and the
+    # state the refit started from
+    import copy
+
+    ys, us = _data(*SENSOR_GAIN, seed=0)
+    bank = HypothesisBank(HypothesisConfig())
+    started = []
+    orig = bank._fit_parts
+
+    def recording(st):
+        ref = copy.deepcopy(bank)            # before the job exists: the state the refit starts from
+        del ref._fit_parts                   # the class's own, not this recorder
+        started.append(ref.fit(st))
+        return orig(st)
+
+    bank._fit_parts = recording
+    t_open = T_CHANGE + 2
+    landed, steps_with_job = [], 0
+    for t in range(t_open + 90):
+        if t == t_open:
+            bank.start(_model(), ys[t - 1], t)
+        before = bank._scores
+        bank.observe(ys[t], us[t - 1] if t else 0.0, t, t_open)
+        steps_with_job += bank._job is not None
+        if bank._scores is not before:
+            landed.append(dict(bank._scores))
+    assert bank.winner == "C" and len(landed) >= 10 and len(landed) == len(started)
+    assert steps_with_job >= 3 * 8               # after the first decision each refit took 4 steps
+    for got, want in zip(landed, started):
+        assert got.keys() == want.keys()
+        for k in want:
+            assert abs(got[k] - want[k]) < 1e-9, k
