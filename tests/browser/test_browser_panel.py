@@ -152,9 +152,15 @@ def test_panel_compare_run_charts_scene_shift_and_controls(service: Service, pag
     page.wait_for_function(f"{UPLOTS}.every(u => u.chart.data[0].length === 100)", timeout=10000)
 
     # Pause with the panel's button: both runs pause, the charts stop advancing.
-    page.get_by_role("button", name="Pause", exact=True).click()
+    # (as for Stop below: a click that lands during a re-render under load is repeated, at most three)
     with service.api() as c:
-        states = _poll(lambda: {c.get(f"/runs/{i}").json()["state"] for i in (cf["id"], base["id"])} == {"paused"})
+        def both_paused():
+            return {c.get(f"/runs/{i}").json()["state"] for i in (cf["id"], base["id"])} == {"paused"}
+        for _ in range(3):
+            page.get_by_role("button", name="Pause", exact=True).click()
+            states = _poll(both_paused, timeout=10.0)
+            if states:
+                break
     assert states, "Pause in the panel did not pause the pair"
     with service.api() as c:
         t_paused = c.get(f"/runs/{cf['id']}").json()["t"]     # the next step to run

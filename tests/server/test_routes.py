@@ -275,7 +275,9 @@ def test_sse_stream_sends_state_steps_shift_and_ends_with_final_state(client):
 
 
 def test_sse_replay_with_since_for_a_finished_run(client):
-    rid = _start(client, steps=400, rate_hz=None)
+    # paced at 500 Hz (0.8 s in all) so the shift at t=390 is posted well before the run gets there:
+    # at full speed a 400-step run can finish before the request lands (a CI run did)
+    rid = _start(client, steps=400, rate_hz=500)
     assert client.post(f"/runs/{rid}/shifts", json={**SHIFT, "at": 390}).json() == {"applies_at": 390}
     wait_for(lambda: _state(client, rid) == "finished")
     with client.stream("GET", f"/runs/{rid}/stream", params={"since": 10}) as s:
