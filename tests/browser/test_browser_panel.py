@@ -73,8 +73,17 @@ def test_panel_compare_run_charts_scene_shift_and_controls(service: Service, pag
     page.wait_for_function(f"{UPLOTS}.length >= 6", timeout=30000)
     page.get_by_text("Connected").wait_for(timeout=30000)
 
-    # Start a run from the panel: defaults abrupt / cf, compare with nominal in lockstep, 25 Hz.
+    # Start a run from the panel: defaults abrupt / cf, compare with nominal in lockstep, 25 Hz; steps -1
+    # (until stopped): at 25 Hz the scenario's 900 steps end in 36 s, and after a few earlier tests the
+    # commands below can come later than that (a finished run refuses shifts)
     page.get_by_text("Start a run", exact=True).click()
+    # the Steps field is the number input just before "Rate Hz" (25); viser's inputs have no labels
+    k = page.evaluate("() => [...document.querySelectorAll('input')].findIndex(e => e.type !== 'hidden' && e.value === '25')")
+    assert k > 0, "no Rate Hz input"
+    steps = page.locator("input").nth(k - 1)
+    assert steps.input_value() == "0", steps.input_value()
+    steps.fill("-1")
+    steps.press("Tab")
     page.get_by_role("button", name="Start", exact=True).click()
     new = _poll(lambda: [r for r in _runs(service) if r["id"] not in before and r["state"] == "running"])
     assert len(new) == 2, new
@@ -139,6 +148,7 @@ def test_panel_compare_run_charts_scene_shift_and_controls(service: Service, pag
             sh = c.get(f"/runs/{cf['id']}").json()["shifts"]
             return sh if len(sh) >= 2 else None
         for _ in range(3):
+            page.keyboard.press("Escape")     # a select that took the focus may have opened over the button
             page.get_by_role("button", name="Apply custom shift").click()
             shifts = _poll(second_shift, timeout=10.0)
             if shifts:
