@@ -142,6 +142,11 @@ def _logsumexp(a: np.ndarray) -> np.ndarray:
     return m + np.log(np.exp(a - m[:, None]).sum(axis=1))
 
 
+def _profiled_g(F: np.ndarray, S0u: np.ndarray, S1u: np.ndarray, Suu: float) -> np.ndarray:
+    """The least-squares G (k, 2) given F (k, 2, 2): (sum u y1 - F sum u y0) / sum u^2."""
+    return (S1u[None, :] - F @ S0u) / Suu
+
+
 def _w(F: np.ndarray, G: np.ndarray) -> np.ndarray:
     W = np.empty((2, 3))
     W[:, :2] = F
@@ -201,6 +206,7 @@ class HypothesisBank:
         self._k = 0
         self._A0 = self._C0 = np.eye(2)
         self._B0 = np.zeros(2)
+        self._A0C0i = np.eye(2)
         # the onset: the latest samples seen while closed or open (consecutive steps only), the ones
         # from before the event that opened the bank, and the event's own first sample
         self._recent: deque[np.ndarray] = deque(maxlen=cfg.onset_steps)
@@ -227,6 +233,7 @@ class HypothesisBank:
         """Open (or restart) on a surprise event, against the model as it stands now."""
         A, B, C = model.structural_matrices()
         self._A0, self._B0, self._C0 = A.copy(), B[:, 0].copy(), C.copy()
+        self._A0C0i = self._A0 @ np.linalg.inv(self._C0)     # the transition map's F part (`_wt`)
         self.anchor = model.get_params().copy()
         self._clear()
         self._last_y = None if y_prev is None else y_prev.copy()
@@ -429,7 +436,7 @@ class HypothesisBank:
 
         def wof(Cs: np.ndarray, fr: np.ndarray) -> np.ndarray:       # [F | G] (m, 2, 3)
             F = Cs @ A0 @ np.linalg.inv(Cs)
-            G = np.where(fr[:, None], (S1u[None, :] - F @ S0u) / Suu, Cs @ B0)
+            G = np.where(fr[:, None], _profiled_g(F, S0u, S1u, Suu), Cs @ B0)
             return np.concatenate([F, G[:, :, None]], axis=2)
 
         def jac(th: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -505,8 +512,7 @@ class HypothesisBank:
         def f(cs: np.ndarray) -> np.ndarray:
             C = cs.reshape(-1, 2, 2)
             F = C @ self._A0 @ np.linalg.inv(C)
-            G = (S1u[None, :] - F @ S0u) / Suu
-            return np.concatenate([F, G[:, :, None]], axis=2)
+            return np.concatenate([F, _profiled_g(F, S0u, S1u, Suu)[:, :, None]], axis=2)
         return f
 
     @staticmethod
@@ -524,7 +530,7 @@ class HypothesisBank:
         """[F | G] (k, 2, 3) of the step at which the sensor changes to C: y[tau] = C A0 C0^-1 y[tau-1]
         + C B0 u[tau-1] (the state is continuous; it was still seen through C0)."""
         C = cs.reshape(-1, 2, 2)
-        return np.concatenate([C @ (self._A0 @ np.linalg.inv(self._C0)), (C @ self._B0)[:, :, None]], axis=2)
+        return np.concatenate([C @ self._A0C0i, (C @ self._B0)[:, :, None]], axis=2)
 
     def _sensor(self, fam: str, th: np.ndarray) -> np.ndarray:
         """The sensor matrices (k, 2, 2) of a sub-family for parameters th (k, d)."""
