@@ -167,8 +167,11 @@ def rate_limit(step: np.ndarray, epsilon: float) -> tuple[np.ndarray, float, boo
 
 def adapt_step(cfg: AdaptConfig, prior: AdaptPrior, state: AdaptState, model: LatentModel, belief: Belief,
                u: float, y: np.ndarray, t: int, t_event: int, s_norm: float,
-               active: tuple[str, ...] | None = None, anchor: np.ndarray | None = None) -> AdaptResult:
-    """One adaptation step at time t (belief over z_t, input u_t, observation y = o[t+1])."""
+               active: tuple[str, ...] | None = None, anchor: np.ndarray | None = None,
+               goal: np.ndarray | None = None) -> AdaptResult:
+    """One adaptation step at time t (belief over z_t, input u_t, observation y = o[t+1]).
+    `goal` (p,), where given: the active blocks move toward it (the structural bank's batch fit)
+    instead of along the Gauss-Newton direction, within the same step size and rate limit."""
     theta = model.get_params()
     p = len(theta)
     sens = None
@@ -201,7 +204,9 @@ def adapt_step(cfg: AdaptConfig, prior: AdaptPrior, state: AdaptState, model: La
         # only the active blocks move (Gauss-Newton on their sub-block); the others hold or go to anchor
         ia, ix, lam_diag, lam_a, theta0_a = prior._sub(tuple(active))
         delta = np.zeros(p) if anchor is None else anchor - theta
-        if len(ia):
+        if len(ia) and goal is not None:
+            delta[ia] = goal[ia] - theta[ia]
+        elif len(ia):
             Fa = F[ix] + lam_diag
             ga = score[ia] - lam_a * (theta[ia] - theta0_a)  # type: ignore[index]
             delta[ia] = _solve(Fa, ga)

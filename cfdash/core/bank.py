@@ -85,6 +85,7 @@ class HypothesisConfig:
     """Competing structural explanations of a surprise, compared by windowed BIC."""
 
     hypotheses: tuple[str, ...] = ("none", "gain", "B", "A", "C", "B+C")
+    stability_slack: float = 0.005  # `block_target`: spectral radius the gradient may add over fit and event
     c_prior: float = 8.0          # nats the sensor hypothesis starts behind (module doc)
     margin: float = 2.0           # nats a hypothesis must gain over the current winner (Bayes factor e^2) ...
     separation: float = 2.0       # ... and over every rival hypothesis (else: ambiguous, keep the winner)
@@ -228,6 +229,37 @@ class HypothesisBank:
         """Where the blocks outside the winner go: back to the model at the event while the bank is
         open (so an early wrong guess is undone); once it closes they hold."""
         return self.anchor if self.open else None
+
+    def block_target(self, dA_now: np.ndarray) -> np.ndarray | None:
+        """A guard on the A block while "A" wins and the bank is open: where the recursive gradient has
+        taken the A block (dA_now, its change since the event) to a model whose slowest mode is slower
+        than both the model at the event and the window's batch fit allow (spectral radius above both
+        by `stability_slack`), the change dA = C0^-1 F C0 - A0 of the window's least-squares F (G = G0)
+        in model coordinates, for the A block to move toward; None otherwise.
+
+        The gradient of `adapt_step` sees the window one sample at a time through an information matrix
+        smoothed over ~20 steps; right after a decision it can leave the slow modes ill-determined and
+        step through an unstable model (tuning/dynamics-similarity-450 seed 8: spectral radius 1.02 for
+        40 steps, u saturated, x2 past its bound), while the batch fit of the same samples is within 0.01
+        of the change. The guard leaves every other case to the gradient: pulling towards the batch fit
+        always (tried) lags a gradual drift, whose window mixes the old dynamics with the new (gradual:
+        cf x1 RMSE 0.036 -> 0.072, seeds 0, 1, 4, 8)."""
+        if not self.open or self.winner != "A" or len(self._buf) < self.cfg.min_steps:
+            return None
+        M = self._M
+        S00 = M[:2, :2]
+        if np.linalg.cond(S00) > 1e8:
+            return None
+        G0 = self._C0 @ self._B0
+        F = (M[3:5, :2] - np.outer(G0, M[2, :2])) @ np.linalg.inv(S00)
+        dA = np.linalg.inv(self._C0) @ F @ self._C0 - self._A0
+
+        def rho(A: np.ndarray) -> float:
+            return float(np.max(np.abs(np.linalg.eigvals(A))))
+
+        if rho(self._A0 + dA_now) > max(rho(self._A0 + dA), rho(self._A0)) + self.cfg.stability_slack:
+            return dA
+        return None
 
     def start(self, model: LatentModel, y_prev: np.ndarray | None, t: int) -> None:
         """Open (or restart) on a surprise event, against the model as it stands now."""

@@ -276,8 +276,16 @@ class Controller:
         gain = None
         if self.adapt_cfg is not None and self.prior is not None and self.belief is not None:
             active, anchor = self._structure(t, y, s)
+            goal = None
+            if self.bank is not None and anchor is not None and "A" in self.prior.blocks:
+                ia = self.prior.blocks["A"]
+                nz = m.nz
+                dA = self.bank.block_target((m.get_params()[ia] - anchor[ia]).reshape(nz, nz))
+                if dA is not None:
+                    goal = anchor.copy()
+                    goal[ia] += dA.ravel()
             res = adapt_step(self.adapt_cfg, self.prior, self.adapt_state, m, self.belief, self.u_prev, y,
-                             t - 1, self.t_event, s.norm, active, anchor)
+                             t - 1, self.t_event, s.norm, active, anchor, goal)
             m.set_params(res.theta)
             pred = predict(m, self.belief, self.u_prev, t - 1)   # the predictive under theta[t+1]
             gain = kalman_gain(pred) if res.sens is not None else None   # shared with the update below
