@@ -205,6 +205,9 @@ class HypothesisBank:
         # a refit in progress: its parts and the window size it was taken at (`_fit_parts`)
         self._job: tuple[Generator[None, None, dict[str, float]], int] | None = None
         self._k = 0
+        # a working decision holds (`decide`): the last step the controller was surprised
+        self._surprised_at = 10**9
+        self._hold = False
         self._A0 = self._C0 = np.eye(2)
         self._B0 = np.zeros(2)
         self._A0C0i = np.eye(2)
@@ -327,8 +330,17 @@ class HypothesisBank:
                 self._recent.clear()
             self._seen = (t, y.copy())
 
-    def observe(self, y: np.ndarray, u_prev: float, t: int, t_event: int) -> str:
+    def observe(self, y: np.ndarray, u_prev: float, t: int, t_event: int, surprised: bool = True) -> str:
+        """One sample; `surprised`: the controller's smoothed surprise is above its event threshold now
+        (the decision rule holds a working decision, `decide`)."""
         self._remember(y, u_prev, t)
+        if surprised:
+            self._surprised_at = t
+        self._hold = (t - self._surprised_at > self.cfg.min_steps and self._surprised_at < 10**9
+                      and bool(HYPOTHESIS_BLOCKS.get(self.winner, ())))
+        return self._observe(y, u_prev, t, t_event)
+
+    def _observe(self, y: np.ndarray, u_prev: float, t: int, t_event: int) -> str:
         if not self.open:
             return self.winner
         if t - t_event > self.cfg.window:
@@ -365,6 +377,14 @@ class HypothesisBank:
         cur = current if current in sc else "none"
         need = 1.0 if n >= self.cfg.min_steps else 4.0
         if best == cur or sc[best] <= sc[cur] + need * self.cfg.margin:
+            return current
+        # a decision that adapts blocks holds once the model it made has predicted without surprise
+        # for `min_steps` steps: after
+        # the change, hypotheses equivalent in output space (an eigenvalue-keeping A change and a C
+        # change) trade places by a few nats as the window slides (the plant's tanh bend absorbed by
+        # one family's free numbers more than the other's), and each switch re-learns another block;
+        # a switch that only adds blocks (A -> A+B) is a refinement and is not held
+        if self._hold and not set(HYPOTHESIS_BLOCKS[best]) >= set(HYPOTHESIS_BLOCKS[cur]):
             return current
         # a rival that adapts a superset of best's blocks (B+C against C, B against gain) is not another
         # explanation but the same one with more free numbers: BIC has weighed it already

@@ -231,7 +231,8 @@ class Controller:
                                  and t - bank.opened_at[-1] > bank.cfg.early_steps):
                 bank.start(self.model, self.y_prev, t)
         before = self.hypothesis
-        self.hypothesis = bank.observe(y, self.u_prev, t, self.t_event)
+        self.hypothesis = bank.observe(y, self.u_prev, t, self.t_event,
+                                      s.smoothed > self.adapt_cfg.event_threshold)
         if self.hypothesis != before:
             self.t_event = t - 1   # a structural decision restarts the step schedule
         return bank.active(), bank.target()

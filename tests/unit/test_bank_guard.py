@@ -57,3 +57,27 @@ def test_no_guard_while_the_winner_is_not_A_or_the_bank_is_closed() -> None:
     bank = _bank_after_change()
     bank.reset()
     assert bank.block_target(np.eye(2)) is None
+
+
+def test_a_working_decision_holds_against_an_equivalent_rival_but_not_a_refinement() -> None:
+    bank = HypothesisBank(HypothesisConfig())
+    sc = {"none": -50.0, "gain": -40.0, "B": -30.0, "A": 0.0, "C": 5.0, "A+B": -10.0, "B+C": -20.0}
+    assert bank.decide(sc, "A", 100) == "C"          # no hold: the plain margin decides
+    bank._hold = True
+    assert bank.decide(sc, "A", 100) == "A"          # held: C adapts another block
+    refine = dict(sc, C=-5.0, **{"A+B": 5.0})
+    assert bank.decide(refine, "A", 100) == "A+B"    # A+B only adds a block: not held
+
+
+def test_the_hold_starts_after_min_steps_without_surprise() -> None:
+    bank = _bank_after_change(n=40)
+    assert bank.winner == "A"
+    y = np.array([0.1, 0.1])
+    bank.observe(y, 0.0, 40, 0, surprised=True)
+    for t in range(41, 41 + bank.cfg.min_steps):
+        bank.observe(y, 0.0, t, 0, surprised=False)
+        assert not bank._hold
+    bank.observe(y, 0.0, 41 + bank.cfg.min_steps, 0, surprised=False)
+    assert bank._hold
+    bank.observe(y, 0.0, 42 + bank.cfg.min_steps, 0, surprised=True)
+    assert not bank._hold
