@@ -143,6 +143,18 @@ def _logsumexp(a: np.ndarray) -> np.ndarray:
     return m + np.log(np.exp(a - m[:, None]).sum(axis=1))
 
 
+def _spectral_radius(A: np.ndarray) -> float:
+    """max |eigenvalue| (closed form for 2 x 2: the roots of l^2 - tr l + det)."""
+    if A.shape == (2, 2):
+        tr, det = float(A[0, 0] + A[1, 1]), float(A[0, 0] * A[1, 1] - A[0, 1] * A[1, 0])
+        disc = 0.25 * tr * tr - det
+        if disc >= 0.0:
+            r = disc ** 0.5
+            return max(abs(0.5 * tr + r), abs(0.5 * tr - r))
+        return abs(det) ** 0.5        # complex pair: |l|^2 = det
+    return float(np.max(np.abs(np.linalg.eigvals(A))))
+
+
 def _profiled_g(F: np.ndarray, S0u: np.ndarray, S1u: np.ndarray, Suu: float) -> np.ndarray:
     """The least-squares G (k, 2) given F (k, 2, 2): (sum u y1 - F sum u y0) / sum u^2."""
     return (S1u[None, :] - F @ S0u) / Suu
@@ -211,6 +223,7 @@ class HypothesisBank:
         self._A0 = self._C0 = np.eye(2)
         self._B0 = np.zeros(2)
         self._A0C0i = np.eye(2)
+        self._rho0 = 1.0
         # the onset: the latest samples seen while closed or open (consecutive steps only), the ones
         # from before the event that opened the bank, and the event's own first sample
         self._recent: deque[np.ndarray] = deque(maxlen=cfg.onset_steps)
@@ -249,6 +262,10 @@ class HypothesisBank:
         cf x1 RMSE 0.036 -> 0.072, seeds 0, 1, 4, 8)."""
         if not self.open or self.winner != "A" or len(self._buf) < self.cfg.min_steps:
             return None
+        slack = self.cfg.stability_slack
+        r_now = _spectral_radius(self._A0 + dA_now)
+        if r_now <= self._rho0 + slack:      # the cheap half of the test first (most steps end here)
+            return None
         M = self._M
         S00 = M[:2, :2]
         if np.linalg.cond(S00) > 1e8:
@@ -256,19 +273,14 @@ class HypothesisBank:
         G0 = self._C0 @ self._B0
         F = (M[3:5, :2] - np.outer(G0, M[2, :2])) @ np.linalg.inv(S00)
         dA = np.linalg.inv(self._C0) @ F @ self._C0 - self._A0
-
-        def rho(A: np.ndarray) -> float:
-            return float(np.max(np.abs(np.linalg.eigvals(A))))
-
-        if rho(self._A0 + dA_now) > max(rho(self._A0 + dA), rho(self._A0)) + self.cfg.stability_slack:
-            return dA
-        return None
+        return dA if r_now > _spectral_radius(self._A0 + dA) + slack else None
 
     def start(self, model: LatentModel, y_prev: np.ndarray | None, t: int) -> None:
         """Open (or restart) on a surprise event, against the model as it stands now."""
         A, B, C = model.structural_matrices()
         self._A0, self._B0, self._C0 = A.copy(), B[:, 0].copy(), C.copy()
         self._A0C0i = self._A0 @ np.linalg.inv(self._C0)     # the transition map's F part (`_wt`)
+        self._rho0 = _spectral_radius(self._A0)
         self.anchor = model.get_params().copy()
         self._clear()
         self._last_y = None if y_prev is None else y_prev.copy()

@@ -278,7 +278,7 @@ class Controller:
         if self.adapt_cfg is not None and self.prior is not None and self.belief is not None:
             active, anchor = self._structure(t, y, s)
             goal = None
-            if self.bank is not None and anchor is not None and "A" in self.prior.blocks:
+            if self.bank is not None and self.bank.winner == "A" and anchor is not None and "A" in self.prior.blocks:
                 ia = self.prior.blocks["A"]
                 nz = m.nz
                 dA = self.bank.block_target((m.get_params()[ia] - anchor[ia]).reshape(nz, nz))
