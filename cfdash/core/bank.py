@@ -395,8 +395,10 @@ class HypothesisBank:
         # the change, hypotheses equivalent in output space (an eigenvalue-keeping A change and a C
         # change) trade places by a few nats as the window slides (the plant's tanh bend absorbed by
         # one family's free numbers more than the other's), and each switch re-learns another block;
-        # a switch that only adds blocks (A -> A+B) is a refinement and is not held
-        if self._hold and not set(HYPOTHESIS_BLOCKS[best]) >= set(HYPOTHESIS_BLOCKS[cur]):
+        # a switch that only adds blocks (A -> A+B) is a refinement and is not held, nor is a return to
+        # a hypothesis that adapts nothing (none, gain: keeping the model is the do-no-harm direction)
+        if (self._hold and HYPOTHESIS_BLOCKS[best]
+                and not set(HYPOTHESIS_BLOCKS[best]) >= set(HYPOTHESIS_BLOCKS[cur])):
             return current
         # a rival that adapts a superset of best's blocks (B+C against C, B against gain) is not another
         # explanation but the same one with more free numbers: BIC has weighed it already

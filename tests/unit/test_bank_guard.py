@@ -67,6 +67,8 @@ def test_a_working_decision_holds_against_an_equivalent_rival_but_not_a_refineme
     assert bank.decide(sc, "A", 100) == "A"          # held: C adapts another block
     refine = dict(sc, C=-5.0, **{"A+B": 5.0})
     assert bank.decide(refine, "A", 100) == "A+B"    # A+B only adds a block: not held
+    back = dict(sc, C=-5.0, none=5.0)
+    assert bank.decide(back, "A", 100) == "none"     # a return to keeping the model: not held
 
 
 def test_the_hold_starts_after_min_steps_without_surprise() -> None:
