@@ -42,7 +42,10 @@ def run_schemathesis(tmp_path: Path, token: str | None, max_examples: int = 10) 
                             "--checks", "all", "--max-examples", str(max_examples), "--request-timeout", "20",
                             "--generation-deterministic", *auth],
                            capture_output=True, text=True, timeout=900, cwd=tmp_path)
-        assert c.get("/health").json()["status"] == "ok"
+        # the server must still answer after the fuzzing; the runs the fuzzer started may still be going
+        # at full speed on 2 cores (a fresh-clone CI run once took over 30 s to answer here: the open
+        # variant, 459 other tests passing), so it gets 120 s
+        assert c.get("/health", timeout=120).json()["status"] == "ok"
     finally:
         stop_server(srv)
     return p.returncode, p.stdout + p.stderr, srv.log.read_text()
