@@ -217,7 +217,8 @@ class HypothesisBank:
         # a refit in progress: its parts and the window size it was taken at (`_fit_parts`)
         self._job: tuple[Generator[None, None, dict[str, float]], int] | None = None
         self._k = 0
-        # a working decision holds (`decide`): the last step the controller was surprised
+        # a working decision holds (`decide`): the last step the controller was surprised (none yet: later
+        # than any step, so no hold)
         self._surprised_at = 10**9
         self._hold = False
         self._A0 = self._C0 = np.eye(2)
@@ -270,6 +271,8 @@ class HypothesisBank:
         S00 = M[:2, :2]
         if np.linalg.cond(S00) > 1e8:
             return None
+        # the "A" hypothesis' fit of `_fit_parts` on the window now, written as F = (...) S00^-1 (sharing
+        # `_fit_parts`' solve moves its last bits, which the loop carries to the 4th decimal of the suite)
         G0 = self._C0 @ self._B0
         F = (M[3:5, :2] - np.outer(G0, M[2, :2])) @ np.linalg.inv(S00)
         dA = np.linalg.inv(self._C0) @ F @ self._C0 - self._A0
@@ -348,8 +351,7 @@ class HypothesisBank:
         self._remember(y, u_prev, t)
         if surprised:
             self._surprised_at = t
-        self._hold = (t - self._surprised_at > self.cfg.min_steps and self._surprised_at < 10**9
-                      and bool(HYPOTHESIS_BLOCKS.get(self.winner, ())))
+        self._hold = t - self._surprised_at > self.cfg.min_steps and bool(HYPOTHESIS_BLOCKS[self.winner])
         return self._observe(y, u_prev, t, t_event)
 
     def _observe(self, y: np.ndarray, u_prev: float, t: int, t_event: int) -> str:
@@ -390,13 +392,12 @@ class HypothesisBank:
         need = 1.0 if n >= self.cfg.min_steps else 4.0
         if best == cur or sc[best] <= sc[cur] + need * self.cfg.margin:
             return current
-        # a decision that adapts blocks holds once the model it made has predicted without surprise
-        # for `min_steps` steps: after
-        # the change, hypotheses equivalent in output space (an eigenvalue-keeping A change and a C
-        # change) trade places by a few nats as the window slides (the plant's tanh bend absorbed by
-        # one family's free numbers more than the other's), and each switch re-learns another block;
-        # a switch that only adds blocks (A -> A+B) is a refinement and is not held, nor is a return to
-        # a hypothesis that adapts nothing (none, gain: keeping the model is the do-no-harm direction)
+        # a decision that adapts blocks holds once the model it made has predicted without surprise for
+        # `min_steps` steps: after the change, hypotheses equivalent in output space (an eigenvalue-keeping
+        # A change and a C change) trade places by a few nats as the window slides (the plant's tanh bend
+        # absorbed by one family's free numbers more than the other's), and each switch re-learns another
+        # block. A switch that only adds blocks (A -> A+B) is a refinement and is not held, nor is a return
+        # to a hypothesis that adapts nothing (none, gain: keeping the model is the do-no-harm direction)
         if (self._hold and HYPOTHESIS_BLOCKS[best]
                 and not set(HYPOTHESIS_BLOCKS[best]) >= set(HYPOTHESIS_BLOCKS[cur])):
             return current

@@ -209,8 +209,9 @@ class Controller:
             self.hypothesis = "none"
 
     def _structure(self, t: int, y: np.ndarray, s: SurpriseStats) -> tuple[tuple[str, ...] | None,
-                                                                            np.ndarray | None]:
-        """Events and the structural bank: which blocks adapt now, and where the others go."""
+                                                                            np.ndarray | None, np.ndarray | None]:
+        """Events and the structural bank: which blocks adapt now, where the others go, and where the
+        active ones go instead of along the gradient (the A-block guard, `HypothesisBank.block_target`)."""
         assert self.adapt_cfg is not None
         s_prev = max(self.s_bar_prev, 1.0)
         self.s_bar_prev = s.smoothed
@@ -221,9 +222,9 @@ class Controller:
             if np.linalg.norm(self.model.get_params() - self.prior.theta0) < 1e-9:
                 self.reverting = False
             else:
-                return (), self.prior.theta0
+                return (), self.prior.theta0, None
         if bank is None:
-            return None, None
+            return None, None, None
         if s.smoothed > self.adapt_cfg.event_threshold:
             # open on an event; start afresh on an abrupt one (a spike far above the level that
             # opened the bank), so samples from before it do not mix into the fits
@@ -235,7 +236,15 @@ class Controller:
                                       s.smoothed > self.adapt_cfg.event_threshold)
         if self.hypothesis != before:
             self.t_event = t - 1   # a structural decision restarts the step schedule
-        return bank.active(), bank.target()
+        anchor = bank.target()
+        goal = None
+        if bank.winner == "A" and anchor is not None and self.prior is not None and "A" in self.prior.blocks:
+            ia, nz = self.prior.blocks["A"], self.model.nz
+            dA = bank.block_target((self.model.get_params()[ia] - anchor[ia]).reshape(nz, nz))
+            if dA is not None:
+                goal = anchor.copy()
+                goal[ia] += dA.ravel()
+        return bank.active(), anchor, goal
 
     def _recover(self, b: Belief, ref: np.ndarray) -> tuple[QPResult, np.ndarray]:
         """The way out of an input lock-up (state outside the box, |u| at its bound for `lockup_steps`
@@ -276,15 +285,7 @@ class Controller:
         alpha = eta = cfi = drift = dnorm = 0.0
         gain = None
         if self.adapt_cfg is not None and self.prior is not None and self.belief is not None:
-            active, anchor = self._structure(t, y, s)
-            goal = None
-            if self.bank is not None and self.bank.winner == "A" and anchor is not None and "A" in self.prior.blocks:
-                ia = self.prior.blocks["A"]
-                nz = m.nz
-                dA = self.bank.block_target((m.get_params()[ia] - anchor[ia]).reshape(nz, nz))
-                if dA is not None:
-                    goal = anchor.copy()
-                    goal[ia] += dA.ravel()
+            active, anchor, goal = self._structure(t, y, s)
             res = adapt_step(self.adapt_cfg, self.prior, self.adapt_state, m, self.belief, self.u_prev, y,
                              t - 1, self.t_event, s.norm, active, anchor, goal)
             m.set_params(res.theta)

@@ -69,22 +69,10 @@ def propagate_cov(Sigma0: np.ndarray, As: Sequence[np.ndarray] | np.ndarray,
     return out
 
 
-def _propagate_ti(Sigma0: np.ndarray, A: np.ndarray, Q: np.ndarray, N: int) -> np.ndarray:
-    """np.array(propagate_cov(Sigma0, [A] * N, [Q] * N)), written into one array (the same products)."""
-    P = np.empty((N,) + Sigma0.shape)
-    AT = A.T
-    S = Sigma0
-    for k in range(N):
-        Pk = P[k]
-        np.dot(np.dot(A, S), AT, out=Pk)
-        np.add(Pk, Q, out=Pk)
-        S = Pk
-    return P
-
-
-def _propagate_into(Sigma0: np.ndarray, As: np.ndarray, Qs: Sequence[np.ndarray] | np.ndarray) -> np.ndarray:
-    """np.array(propagate_cov(Sigma0, As, Qs)) for a stacked As (N, n, n), written into one array (the same
-    products: np.dot into `out` is the same BLAS call)."""
+def _propagate_into(Sigma0: np.ndarray, As: Sequence[np.ndarray] | np.ndarray,
+                    Qs: Sequence[np.ndarray] | np.ndarray) -> np.ndarray:
+    """np.array(propagate_cov(Sigma0, As, Qs)) written into one array (N, n, n) (the same products:
+    np.dot into `out` is the same BLAS call); a time-invariant plan passes (A,) * N and (Q,) * N."""
     N = len(As)
     P = np.empty((N,) + Sigma0.shape)
     S = Sigma0
@@ -131,14 +119,14 @@ def plan_variances(model: LatentModel, cov0: np.ndarray, trans: list, decs: list
                 memo = model.__dict__.setdefault("_pv_memo", {})
                 pv = memo.get(key)
                 if pv is None:
-                    pv = _decoded_variances(D, _propagate_ti(cov0, A, Q, N), Rx)
+                    pv = _decoded_variances(D, _propagate_into(cov0, (A,) * N, (Q,) * N), Rx)
                     pv.setflags(write=False)
                     if len(memo) > 16:
                         memo.clear()
                     memo[key] = pv
                 return pv
-            return _decoded_variances(D, _propagate_ti(cov0, A, Q, N), Rx)
-        P = np.array(propagate_cov(cov0, [A] * N, [Q] * N))
+            return _decoded_variances(D, _propagate_into(cov0, (A,) * N, (Q,) * N), Rx)
+        P = _propagate_into(cov0, (A,) * N, (Q,) * N)
     else:
         at = getattr(trans, "at", None)
         qvar = getattr(trans, "qvar", None)
