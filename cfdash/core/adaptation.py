@@ -168,10 +168,13 @@ def rate_limit(step: np.ndarray, epsilon: float) -> tuple[np.ndarray, float, boo
 def adapt_step(cfg: AdaptConfig, prior: AdaptPrior, state: AdaptState, model: LatentModel, belief: Belief,
                u: float, y: np.ndarray, t: int, t_event: int, s_norm: float,
                active: tuple[str, ...] | None = None, anchor: np.ndarray | None = None,
-               goal: np.ndarray | None = None) -> AdaptResult:
+               goal: np.ndarray | None = None, revert: bool = False) -> AdaptResult:
     """One adaptation step at time t (belief over z_t, input u_t, observation y = o[t+1]).
     `goal` (p,), where given: the active blocks move toward it (the structural bank's batch fit)
-    instead of along the Gauss-Newton direction, within the same step size and rate limit."""
+    instead of along the Gauss-Newton direction, within the same step size and rate limit.
+    `revert`: the do-no-harm return. All of theta goes back to theta_0 along a straight line at the
+    rate limit (alpha = 1: it arrives exactly, in ceil(||theta - theta_0|| / epsilon) steps, or at once
+    without the rate limit; the step-size schedule would make the approach geometric, with no end)."""
     theta = model.get_params()
     p = len(theta)
     sens = None
@@ -211,6 +214,8 @@ def adapt_step(cfg: AdaptConfig, prior: AdaptPrior, state: AdaptState, model: La
             ga = score[ia] - lam_a * (theta[ia] - theta0_a)  # type: ignore[index]
             delta[ia] = _solve(Fa, ga)
     eta, alpha = step_size(cfg, t, t_event, s_norm)
+    if revert:
+        delta, alpha = prior.theta0 - theta, 1.0
     dn = _norm(delta)
     if cfg.rate_limit:
         step, n, limited = rate_limit(alpha * delta, cfg.epsilon)

@@ -287,7 +287,7 @@ class Controller:
         if self.adapt_cfg is not None and self.prior is not None and self.belief is not None:
             active, anchor, goal = self._structure(t, y, s)
             res = adapt_step(self.adapt_cfg, self.prior, self.adapt_state, m, self.belief, self.u_prev, y,
-                             t - 1, self.t_event, s.norm, active, anchor, goal)
+                             t - 1, self.t_event, s.norm, active, anchor, goal, revert=self.reverting)
             m.set_params(res.theta)
             pred = predict(m, self.belief, self.u_prev, t - 1)   # the predictive under theta[t+1]
             gain = kalman_gain(pred) if res.sens is not None else None   # shared with the update below

@@ -289,3 +289,25 @@ def test_inactive_blocks_return_towards_the_anchor():
                      active=("C",), anchor=anchor)
     assert np.linalg.norm(lim.theta - th) == pytest.approx(1e-3, rel=1e-9)
     assert np.linalg.norm(lim.theta[:6] - anchor[:6]) < np.linalg.norm(th[:6] - anchor[:6])
+
+
+@pytest.mark.parametrize("rate_limit_on", [True, False])
+def test_revert_returns_to_theta0_in_a_straight_line_at_the_rate_limit(rate_limit_on):
+    """The do-no-harm return: alpha = 1 along theta0 - theta, each step of length epsilon, and the last
+    one lands on theta0 exactly (the schedule's geometric approach never would); at once without the
+    rate limit. Whatever the bank's blocks or the gradient say."""
+    cfg, prior, m, b, u, y = _setup(epsilon=0.01, rate_limit=rate_limit_on)
+    d0 = m.get_params() - prior.theta0
+    dist = float(np.linalg.norm(d0))
+    steps = int(np.ceil(dist / 0.01)) if rate_limit_on else 1
+    for _ in range(steps):
+        before = m.get_params()
+        res = adapt_step(cfg, prior, AdaptState(), m, b, u, y, 5, 0, 1.0, ("A",), None, revert=True)
+        step = res.theta - before
+        remaining = float(np.linalg.norm(before - prior.theta0))
+        assert res.report.alpha == 1.0
+        # along the straight line back, of length min(epsilon, what is left)
+        np.testing.assert_allclose(step / np.linalg.norm(step), -d0 / dist, atol=1e-12)
+        assert res.report.drift == pytest.approx(min(0.01, remaining) if rate_limit_on else remaining, rel=1e-12)
+        m.set_params(res.theta)
+    np.testing.assert_allclose(m.get_params(), prior.theta0, atol=1e-15)
