@@ -127,9 +127,13 @@ def gaussian_loglik(res: np.ndarray) -> float:
     return -0.5 * n * (float(np.linalg.slogdet(S)[1]) + p * (1.0 + LOG2PI))
 
 
+_RIDGE2 = 1e-12 * np.eye(2)     # the ridge the 2 x 2 residual covariances get (one constant, read-only)
+_RIDGE2.setflags(write=False)
+
+
 def _loglik_rss2(R: np.ndarray, n: int) -> np.ndarray:
     """`gaussian_loglik` of 2-D residuals from their sums of outer products R = res^T res (H, 2, 2)."""
-    S = R / n + 1e-12 * np.eye(2)
+    S = R / n + _RIDGE2
     det = S[:, 0, 0] * S[:, 1, 1] - S[:, 0, 1] * S[:, 1, 0]
     bad = ~(det > 0)
     if bad.any():   # not positive definite by rounding: the general log-determinant
@@ -171,6 +175,18 @@ try:   # LAPACK's gesv without np.linalg.solve's wrapper (these systems are 2..4
     from numpy.linalg import _umath_linalg as _ul
 except ImportError:  # pragma: no cover - another numpy layout
     _ul = None  # type: ignore[assignment]
+
+
+def _inv(a: np.ndarray) -> np.ndarray:
+    """np.linalg.inv of a matrix or a stack of them, bit for bit (the same LAPACK gufunc, without the
+    wrapper's checks: a few us a call, ~10 calls a refit); a singular or non-finite input goes through
+    np.linalg.inv itself (its LinAlgError)."""
+    if _ul is not None:
+        with np.errstate(all="ignore"):
+            x = _ul.inv(a, signature="d->d")
+        if np.isfinite(x).all():
+            return x
+    return np.linalg.inv(a)
 
 
 def _lsq(A: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -432,7 +448,7 @@ class HypothesisBank:
         Sxx, Sx1, S11 = M[:3, :3], M[:3, 3:], M[3:, 3:]     # x = (y0, u): regressors; y1: targets
         S0u, S1u, Suu = M[:2, 2], M[3:, 2], float(M[2, 2])
         A0, B0, C0 = self._A0, self._B0, self._C0
-        F0 = C0 @ A0 @ np.linalg.inv(C0)
+        F0 = C0 @ A0 @ _inv(C0)
         G0 = C0 @ B0
         hyps = self.cfg.hypotheses
         W: dict[str, np.ndarray] = {"none": _w(F0, G0)}     # each hypothesis' fitted [F | G] (2 x 3)
@@ -502,7 +518,7 @@ class HypothesisBank:
             return (1.0 + r * (th[:, None] - 1.0))[:, :, None] * C0[None]
 
         def wof(Cs: np.ndarray, fr: np.ndarray) -> np.ndarray:       # [F | G] (m, 2, 3)
-            F = Cs @ A0 @ np.linalg.inv(Cs)
+            F = Cs @ A0 @ _inv(Cs)
             G = np.where(fr[:, None], _profiled_g(F, S0u, S1u, Suu), Cs @ B0)
             return np.concatenate([F, G[:, :, None]], axis=2)
 
@@ -544,9 +560,8 @@ class HypothesisBank:
         Cs = sensors(ths.ravel(), np.repeat(rows, m, axis=0))
         Wc, Wt = wof(Cs, np.repeat(free, m)), self._wt(Cs)
         R = self._rss(Wc, Sxx, Sx1, S11)
-        ell = self._ell(X, W0, Wc, Wt, R / n)                                   # (K m, m)
-        idx = np.arange(K * m)
-        lc = (_loglik_rss2(R, n) + ell[idx, idx % m]).reshape(K, m)
+        ell = self._ell(X, W0, Wc, Wt, R / n, diag=m)                           # (K m,): ell[h, h % m]
+        lc = (_loglik_rss2(R, n) + ell).reshape(K, m)
         return _logsumexp(lc) - np.log(m) - pen
 
     def _sensor_score(self, fam: str, free_g: bool, X: np.ndarray | None, W0: np.ndarray, Sxx: np.ndarray,
@@ -562,9 +577,7 @@ class HypothesisBank:
             Cs = self._sensor(fam, ths)
             Wc, Wt = f(Cs), self._wt(Cs)
             R = self._rss(Wc, Sxx, Sx1, S11)
-            ell = self._ell(X, W0, Wc, Wt, R / n)                                  # (L+2, L+2)
-            k = np.arange(len(ths))
-            lc = _loglik_rss2(R, n) + ell[k, k]
+            lc = _loglik_rss2(R, n) + self._ell(X, W0, Wc, Wt, R / n, diag=len(ths))   # ell[k, k]
             sc = float(_logsumexp(lc[None])[0] - np.log(len(ths)))
         else:
             Wc = f(self._sensor(fam, th[None]))
@@ -578,7 +591,7 @@ class HypothesisBank:
 
         def f(cs: np.ndarray) -> np.ndarray:
             C = cs.reshape(-1, 2, 2)
-            F = C @ self._A0 @ np.linalg.inv(C)
+            F = C @ self._A0 @ _inv(C)
             return np.concatenate([F, _profiled_g(F, S0u, S1u, Suu)[:, :, None]], axis=2)
         return f
 
@@ -644,7 +657,8 @@ class HypothesisBank:
         return step
 
     @staticmethod
-    def _ell(X: np.ndarray, W0: np.ndarray, Ws: np.ndarray, Wt: np.ndarray, S: np.ndarray) -> np.ndarray:
+    def _ell(X: np.ndarray, W0: np.ndarray, Ws: np.ndarray, Wt: np.ndarray, S: np.ndarray,
+             diag: int | None = None) -> np.ndarray:
         """Log densities (H, L+2) of the samples around the onset for each change point.
 
         The window fits above see only samples from after the event, where a sensor change C and an
@@ -658,29 +672,46 @@ class HypothesisBank:
         residual covariance in the window (which starts after the event's own sample)."""
         H, L = len(Ws), len(X) - 1
         x, y1 = X[:, :3], X[:, 3:]
-        S = S + 1e-12 * np.eye(2)
+        S = S + _RIDGE2
         det = S[:, 0, 0] * S[:, 1, 1] - S[:, 0, 1] * S[:, 1, 0]
         Si = np.empty_like(S)
         Si[:, 0, 0], Si[:, 1, 1] = S[:, 1, 1] / det, S[:, 0, 0] / det
         Si[:, 0, 1] = Si[:, 1, 0] = -0.5 * (S[:, 0, 1] + S[:, 1, 0]) / det
         const = -0.5 * (np.log(det) + 2 * LOG2PI)
 
-        def logp(W: np.ndarray) -> np.ndarray:      # (H, 2, 3) -> (H, L+1)
-            r = y1[None] - np.einsum("hab,ib->hia", W, x)
+        def logp(r: np.ndarray) -> np.ndarray:      # residuals (H, L+1, 2) -> (H, L+1)
             return const[:, None] - 0.5 * np.einsum("hia,hab,hib->hi", r, Si, r)
 
-        reg, trans = logp(Ws), logp(Wt)
-        old = logp(np.broadcast_to(W0, Ws.shape))
+        def res(W: np.ndarray) -> np.ndarray:       # (H, 2, 3) -> (H, L+1, 2)
+            return y1[None] - np.einsum("hab,ib->hia", W, x)
+
+        reg = logp(res(Ws))
+        # the model at the event is the same for every row: its residuals once, repeated (einsum's
+        # product for one row does not depend on the other rows: the same numbers as H copies of W0)
+        old = logp(np.repeat(res(W0[None]), H, axis=0))
         c_old = np.concatenate([np.zeros((H, 1)), np.cumsum(old, axis=1)], axis=1)        # sum over i < j
         c_reg = np.concatenate([np.cumsum(reg[:, ::-1], axis=1)[:, ::-1], np.zeros((H, 1))], axis=1)  # i >= j
-        js = np.arange(L + 1)
-        ell = c_old[:, js] + trans[:, js] + c_reg[:, js + 1]
-        return np.concatenate([c_reg[:, :1], ell], axis=1)
+        if diag is None:
+            trans = reg if Wt is Ws else logp(res(Wt))
+            js = np.arange(L + 1)
+            ell = c_old[:, js] + trans[:, js] + c_reg[:, js + 1]
+            return np.concatenate([c_reg[:, :1], ell], axis=1)
+        # row h needs column h % diag only: the transition residual at one change point j = h % diag - 1
+        # (the others stay 0 and are not read; einsum gives each entry the same products either way)
+        col = np.arange(H) % diag
+        hs = np.flatnonzero(col)
+        j = col[hs] - 1
+        rt = np.zeros((H, L + 1, 2))
+        rt[hs, j] = y1[j] - np.einsum("hab,hb->ha", Wt[hs], x[j])
+        trans = logp(rt)
+        out = c_reg[:, 0].copy()
+        out[hs] = c_old[hs, j] + trans[hs, j] + c_reg[hs, j + 1]
+        return out
 
     def _wc(self, cs: np.ndarray) -> np.ndarray:
         """[F | G] (k, 2, 3) of the sensor hypothesis for C (k, 2, 2) or c (k, 4): F = C A0 C^-1, G = C B0."""
         C = cs.reshape(-1, 2, 2)
-        return np.concatenate([C @ self._A0 @ np.linalg.inv(C), (C @ self._B0)[:, :, None]], axis=2)
+        return np.concatenate([C @ self._A0 @ _inv(C), (C @ self._B0)[:, :, None]], axis=2)
 
     def _gauss_newton(self, fam: str, Sxx: np.ndarray, Sx1: np.ndarray,
                       f: Callable[[np.ndarray], np.ndarray] | None = None, key: str | None = None) -> np.ndarray:
