@@ -318,6 +318,8 @@ class DeepModel(LatentModel):
         theta = np.asarray(theta, float)
         if theta.shape != (self._p,):
             raise ValueError(f"theta must have shape ({self._p},), got {theta.shape}")
+        if theta.tobytes() == self.get_params().tobytes():
+            return   # the same bits: the heads' point memos stay valid (a step that moved nothing)
         f, o, nz, ny, H = self.f, self.o, self.nz, self.ny, self.hidden
         if self.adapt == "skip":
             f.K[:, :nz] = theta[:nz * nz].reshape(nz, nz)

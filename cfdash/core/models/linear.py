@@ -61,6 +61,11 @@ class LinearModel(LatentModel):
         return np.concatenate((self.A, self.B, self.C), axis=None)   # each flattened, row-major
 
     def set_params(self, theta: np.ndarray) -> None:
+        """A theta with the same bits as the model's keeps its arrays: a step that moves nothing (no
+        block active, 35-70 % of a cf run's steps) then leaves the model steady for the filter's and the
+        tightening's memos (`base._steady`, keyed on the arrays' identity), the same numbers either way."""
+        if theta.tobytes() == self.get_params().tobytes():
+            return
         self.A = theta[0:4].reshape(2, 2).copy()
         self.B = theta[4:6].reshape(2, 1).copy()
         self.C = theta[6:10].reshape(2, 2).copy()
