@@ -73,13 +73,12 @@ def _propagate_into(Sigma0: np.ndarray, As: Sequence[np.ndarray] | np.ndarray,
                     Qs: Sequence[np.ndarray] | np.ndarray) -> np.ndarray:
     """np.array(propagate_cov(Sigma0, As, Qs)) written into one array (N, n, n) (the same products:
     np.dot into `out` is the same BLAS call); a time-invariant plan passes (A,) * N and (Q,) * N."""
-    N = len(As)
-    P = np.empty((N,) + Sigma0.shape)
+    P = np.empty((len(As),) + Sigma0.shape)
     S = Sigma0
-    for k in range(N):
-        A, Pk = As[k], P[k]
-        np.dot(np.dot(A, S), A.T, out=Pk)
-        np.add(Pk, Qs[k], out=Pk)
+    dot, add = np.dot, np.add
+    for A, Q, Pk in zip(As, Qs, P):
+        dot(dot(A, S), A.T, out=Pk)
+        add(Pk, Q, out=Pk)
         S = Pk
     return P
 
