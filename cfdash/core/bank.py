@@ -177,18 +177,6 @@ except ImportError:  # pragma: no cover - another numpy layout
     _ul = None  # type: ignore[assignment]
 
 
-def _inv(a: np.ndarray) -> np.ndarray:
-    """np.linalg.inv of a matrix or a stack of them, bit for bit (the same LAPACK gufunc, without the
-    wrapper's checks: a few us a call, ~10 calls a refit); a singular or non-finite input goes through
-    np.linalg.inv itself (its LinAlgError)."""
-    if _ul is not None:
-        with np.errstate(all="ignore"):
-            x = _ul.inv(a, signature="d->d")
-        if np.isfinite(x).all():
-            return x
-    return np.linalg.inv(a)
-
-
 def _lsq(A: np.ndarray, b: np.ndarray) -> np.ndarray:
     """Least squares of the normal equations A x = b (A symmetric PSD, b a vector or a matrix): a direct
     solve; the minimum-norm lstsq where that fails (A singular)."""
@@ -210,6 +198,16 @@ class WindowStats(NamedTuple):
     def of(y0: np.ndarray, u: np.ndarray, y1: np.ndarray) -> WindowStats:
         W = np.column_stack([y0, u, y1])
         return WindowStats(W.T @ W, len(u))
+
+
+class _GainBatch(NamedTuple):
+    """A batch of one-number sensor sub-families (`HypothesisBank._gain_batch`)."""
+
+    pairs: list[tuple[str, bool]]   # (family, G free)
+    rows: np.ndarray                # (K, 2): which rows of C0 each gain scales
+    free: np.ndarray                # (K,): G free (B+C) or G = C B0 (C)
+    sensors: Callable[[np.ndarray, np.ndarray], np.ndarray]   # (th (m,), rows (m, 2)) -> C (m, 2, 2)
+    wof: Callable[[np.ndarray, np.ndarray], np.ndarray]       # (C (m, 2, 2), free (m,)) -> [F | G] (m, 2, 3)
 
 
 class HypothesisBank:
@@ -448,7 +446,7 @@ class HypothesisBank:
         Sxx, Sx1, S11 = M[:3, :3], M[:3, 3:], M[3:, 3:]     # x = (y0, u): regressors; y1: targets
         S0u, S1u, Suu = M[:2, 2], M[3:, 2], float(M[2, 2])
         A0, B0, C0 = self._A0, self._B0, self._C0
-        F0 = C0 @ A0 @ _inv(C0)
+        F0 = C0 @ A0 @ np.linalg.inv(C0)
         G0 = C0 @ B0
         hyps = self.cfg.hypotheses
         W: dict[str, np.ndarray] = {"none": _w(F0, G0)}     # each hypothesis' fitted [F | G] (2 x 3)
@@ -481,14 +479,20 @@ class HypothesisBank:
             ctx = (X if onset else None, W["none"], Sxx, Sx1, S11, n)
             gains = tuple(f for f in self.cfg.sensor_families if f != "full")
             fam_sc: dict[tuple[str, bool], float] = {}
-            if "full" in self.cfg.sensor_families and "C" in hyps:
-                yield
-                fam_sc[("full", False)] = self._sensor_score("full", False, *ctx)
+            # the one-number families' window fits (Gauss-Newton) in this first part, their scores (jump
+            # steps, onset) in the last two: the parts cost about the same (the numbers do not move)
+            batches = []
             for hyp, free_g in (("C", False), ("B+C", True)):
                 pairs = [(f, free_g) for f in gains if hyp in hyps]
                 if pairs:
-                    yield
-                    fam_sc.update(zip(pairs, self._gain_scores(pairs, *ctx).tolist()))
+                    gb = self._gain_batch(pairs, Sxx, Sx1)
+                    batches.append((gb, self._gain_fit(gb, Sxx, Sx1)))
+            if "full" in self.cfg.sensor_families and "C" in hyps:
+                yield
+                fam_sc[("full", False)] = self._sensor_score("full", False, *ctx)
+            for gb, th in batches:
+                yield
+                fam_sc.update(zip(gb.pairs, self._gain_scores(gb, th, *ctx).tolist()))
             if self._theta is not theta:    # the bank restarted meanwhile: these fits are stale
                 return {}
             for hyp, free_g in (("C", False), ("B+C", True)):
@@ -501,37 +505,41 @@ class HypothesisBank:
                 out[hyp] = float(_logsumexp(sc[None])[0] - np.log(len(sc))) - self.cfg.c_prior
         return out
 
-    def _gain_scores(self, pairs: list[tuple[str, bool]], X: np.ndarray | None, W0: np.ndarray,
-                     Sxx: np.ndarray, Sx1: np.ndarray, S11: np.ndarray, n: int) -> np.ndarray:
-        """`_sensor_score` of the one-number sub-families (a uniform or one channel's gain, with G = C B0
-        or G free), all at once: the same Gauss-Newton, jump steps and onset as there, batched."""
-        K = len(pairs)
+    def _gain_batch(self, pairs: list[tuple[str, bool]], Sxx: np.ndarray, Sx1: np.ndarray) -> _GainBatch:
+        """The one-number sub-families `pairs` (a uniform or one channel's gain, with G = C B0 or G free)
+        as one batch: which rows of C0 the gain scales, which have G free, and their sensors and [F | G]."""
         C0, A0, B0 = self._C0, self._A0, self._B0
         rows = np.array([[1.0, 1.0] if f == "uniform" else [1.0, 0.0] if f == "channel1" else [0.0, 1.0]
-                         for f, _ in pairs])                     # which rows of C0 the gain scales
+                         for f, _ in pairs])
         free = np.array([g for _, g in pairs])
         S0u, S1u, Suu = Sxx[:2, 2], Sx1[2], max(float(Sxx[2, 2]), 1e-12)
-        S1x = Sx1.T
-        h = 1e-6
 
         def sensors(th: np.ndarray, r: np.ndarray) -> np.ndarray:    # th (m,), r (m, 2) -> (m, 2, 2)
             return (1.0 + r * (th[:, None] - 1.0))[:, :, None] * C0[None]
 
         def wof(Cs: np.ndarray, fr: np.ndarray) -> np.ndarray:       # [F | G] (m, 2, 3)
-            F = Cs @ A0 @ _inv(Cs)
+            F = Cs @ A0 @ np.linalg.inv(Cs)
             G = np.where(fr[:, None], _profiled_g(F, S0u, S1u, Suu), Cs @ B0)
             return np.concatenate([F, G[:, :, None]], axis=2)
 
-        def jac(th: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-            Cs = sensors(np.concatenate([th, th + h]), np.vstack([rows, rows]))
-            W = wof(Cs, np.concatenate([free, free]))
-            return Cs[:K], W[:K], (W[:K] - W[K:]) / h
+        return _GainBatch(pairs, rows, free, sensors, wof)
 
-        keys = [("B+C:" if g else "") + f for f, g in pairs]
+    @staticmethod
+    def _gain_jac(gb: _GainBatch, th: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Sensors, [F | G] and the forward differences -d[F | G]/d th (step 1e-6) of a batch at th (K,)."""
+        K, h = len(th), 1e-6
+        Cs = gb.sensors(np.concatenate([th, th + h]), np.vstack([gb.rows, gb.rows]))
+        W = gb.wof(Cs, np.concatenate([gb.free, gb.free]))
+        return Cs[:K], W[:K], (W[:K] - W[K:]) / h
+
+    def _gain_fit(self, gb: _GainBatch, Sxx: np.ndarray, Sx1: np.ndarray) -> np.ndarray:
+        """The batch's window fits th (K,): Gauss-Newton as `_gauss_newton`, warm-started, stored."""
+        keys = [("B+C:" if g else "") + f for f, g in gb.pairs]
         known = [self._theta.get(k) for k in keys]
         th = np.array([1.0 if v is None else float(v[0]) for v in known])
+        S1x = Sx1.T
         for _ in range(self.cfg.gn_iters if any(v is None for v in known) else self.cfg.warm_iters):
-            _, W, Ms = jac(th)
+            _, W, Ms = self._gain_jac(gb, th)
             JtJ = np.einsum("kab,kab->k", Ms, Ms @ Sxx)
             Jtr = np.einsum("kab,kab->k", Ms, S1x[None] - W @ Sxx)
             with np.errstate(all="ignore"):
@@ -539,16 +547,26 @@ class HypothesisBank:
             th[~(np.isfinite(th) & (np.abs(th) > 1e-3))] = 1.0     # keep C invertible
         for k, v in zip(keys, th.tolist()):
             self._theta[k] = np.array([v])
+        return th
+
+    def _gain_scores(self, gb: _GainBatch, th: np.ndarray, X: np.ndarray | None, W0: np.ndarray,
+                     Sxx: np.ndarray, Sx1: np.ndarray, S11: np.ndarray, n: int) -> np.ndarray:
+        """`_sensor_score` of a batch of one-number sub-families from their window fits th (`_gain_fit`),
+        all at once: the same jump steps and onset as there, batched."""
+        K = len(th)
+        rows, free = gb.rows, gb.free
+        S1x = Sx1.T
+        h = 1e-6
         pen = (1.0 + 2.0 * free) * 0.5 * np.log(n)
         if X is None:
-            Cs, W, _ = jac(th)
+            Cs, W, _ = self._gain_jac(gb, th)
             return _loglik_rss2(self._rss(W, Sxx, Sx1, S11), n) - pen
         # the jump steps: one Gauss-Newton step per change point j on the window plus the jump at j
-        Cs, W, Ms = jac(th)
+        Cs, W, Ms = self._gain_jac(gb, th)
         JtJ = np.einsum("kab,kab->k", Ms, Ms @ Sxx)
         Jtr = np.einsum("kab,kab->k", Ms, S1x[None] - W @ Sxx)
         Wt = self._wt(Cs)
-        Mt = (Wt - self._wt(sensors(th + h, rows))) / h
+        Mt = (Wt - self._wt(gb.sensors(th + h, rows))) / h
         x, y1 = X[:, :3], X[:, 3:]
         J = np.einsum("kab,ib->kia", Mt, x)                                     # (K, L+1, 2)
         r = y1[None] - np.einsum("kab,ib->kia", Wt, x)
@@ -557,8 +575,8 @@ class HypothesisBank:
         step[~np.isfinite(step)] = 0.0
         ths = np.concatenate([th[:, None], th[:, None] + step], axis=1)         # (K, L+2)
         m = ths.shape[1]
-        Cs = sensors(ths.ravel(), np.repeat(rows, m, axis=0))
-        Wc, Wt = wof(Cs, np.repeat(free, m)), self._wt(Cs)
+        Cs = gb.sensors(ths.ravel(), np.repeat(rows, m, axis=0))
+        Wc, Wt = gb.wof(Cs, np.repeat(free, m)), self._wt(Cs)
         R = self._rss(Wc, Sxx, Sx1, S11)
         ell = self._ell(X, W0, Wc, Wt, R / n, diag=m)                           # (K m,): ell[h, h % m]
         lc = (_loglik_rss2(R, n) + ell).reshape(K, m)
@@ -591,7 +609,7 @@ class HypothesisBank:
 
         def f(cs: np.ndarray) -> np.ndarray:
             C = cs.reshape(-1, 2, 2)
-            F = C @ self._A0 @ _inv(C)
+            F = C @ self._A0 @ np.linalg.inv(C)
             return np.concatenate([F, _profiled_g(F, S0u, S1u, Suu)[:, :, None]], axis=2)
         return f
 
@@ -711,7 +729,7 @@ class HypothesisBank:
     def _wc(self, cs: np.ndarray) -> np.ndarray:
         """[F | G] (k, 2, 3) of the sensor hypothesis for C (k, 2, 2) or c (k, 4): F = C A0 C^-1, G = C B0."""
         C = cs.reshape(-1, 2, 2)
-        return np.concatenate([C @ self._A0 @ _inv(C), (C @ self._B0)[:, :, None]], axis=2)
+        return np.concatenate([C @ self._A0 @ np.linalg.inv(C), (C @ self._B0)[:, :, None]], axis=2)
 
     def _gauss_newton(self, fam: str, Sxx: np.ndarray, Sx1: np.ndarray,
                       f: Callable[[np.ndarray], np.ndarray] | None = None, key: str | None = None) -> np.ndarray:

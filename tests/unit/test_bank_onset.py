@@ -140,7 +140,8 @@ def test_the_batched_gain_families_score_as_one_at_a_time(seed: int) -> None:
     X = bank._onset_samples()
     pairs = [(f, g) for g in (False, True) for f in ("uniform", "channel1", "channel2")]
     theta = {k: v.copy() for k, v in bank._theta.items()}
-    batched = bank._gain_scores(pairs, X, W0, Sxx, Sx1, S11, n)
+    gb = bank._gain_batch(pairs, Sxx, Sx1)
+    batched = bank._gain_scores(gb, bank._gain_fit(gb, Sxx, Sx1), X, W0, Sxx, Sx1, S11, n)
     for (f, g), got in zip(pairs, batched):
         bank._theta = {k: v.copy() for k, v in theta.items()}
         want = bank._sensor_score(f, g, X, W0, Sxx, Sx1, S11, n)
