@@ -110,6 +110,7 @@ class BMPC:
     def __init__(self, cfg: MPCConfig, nz: int, nx: int, x_max: np.ndarray, u_max: float):
         self.cfg, self.nz, self.nx = cfg, nz, nx
         self.x_max, self.u_max = np.asarray(x_max, float), float(u_max)
+        self._neg_x_max = -self.x_max     # the lower bounds' -x_max + beta (the same sums)
         N = cfg.horizon
         self.N = N
         self.iz = lambda k: k * nz                      # z_{k+1} offset, k = 0..N-1
@@ -299,7 +300,7 @@ class BMPC:
             # == not np.array_equal(self.slotvalP[self._slots["Pz"]], vals), against a copy of those slots
             D_changed = not bool((self._pz_now == vals).all())
         np.subtract(self.x_max - beta, es, out=self._hi)
-        np.subtract(-self.x_max + beta, es, out=self._lo)
+        np.subtract(self._neg_x_max + beta, es, out=self._lo)
         if D_changed:
             self.slotvalP[self._slots["Pz"]] = vals
             self._Px[pos["Pz"]] = vals

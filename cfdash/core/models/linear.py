@@ -33,6 +33,7 @@ class LinearModel(LatentModel):
         self._zero2 = np.zeros(2)
         self._eye = np.eye(2)
         self._Rx = np.zeros((2, 2))
+        self._set: tuple[bytes, np.ndarray, np.ndarray, np.ndarray] | None = None   # the last `set_params`
 
     def transition(self, z, u, t):
         return self.A, self.B, self._zero2
@@ -64,11 +65,16 @@ class LinearModel(LatentModel):
         """A theta with the same bits as the model's keeps its arrays: a step that moves nothing (no
         block active, 35-70 % of a cf run's steps) then leaves the model steady for the filter's and the
         tightening's memos (`base._steady`, keyed on the arrays' identity), the same numbers either way."""
-        if theta.tobytes() == self.get_params().tobytes():
+        tb = theta.tobytes()
+        last = self._set
+        if last is not None and last[0] == tb and last[1] is self.A and last[2] is self.B and last[3] is self.C:
+            return
+        if last is None and tb == self.get_params().tobytes():
             return
         self.A = theta[0:4].reshape(2, 2).copy()
         self.B = theta[4:6].reshape(2, 1).copy()
         self.C = theta[6:10].reshape(2, 2).copy()
+        self._set = (tb, self.A, self.B, self.C)   # what this call wrote (a later assignment shows as new arrays)
 
     def param_blocks(self) -> dict[str, slice]:
         return {"A": slice(0, 4), "B": slice(4, 6), "C": slice(6, 10)}
