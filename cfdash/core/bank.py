@@ -64,6 +64,7 @@ from __future__ import annotations
 from collections import deque
 from collections.abc import Callable, Generator
 from dataclasses import dataclass
+from functools import lru_cache
 from typing import NamedTuple
 
 import numpy as np
@@ -129,6 +130,14 @@ def gaussian_loglik(res: np.ndarray) -> float:
 
 _RIDGE2 = 1e-12 * np.eye(2)     # the ridge the 2 x 2 residual covariances get (one constant, read-only)
 _RIDGE2.setflags(write=False)
+
+
+@lru_cache(maxsize=8)
+def _steps(d: int, h: float) -> np.ndarray:
+    """The point and its d forward-difference points, as offsets (d + 1, d): [0; h I] (read-only)."""
+    out = np.vstack([np.zeros(d), np.eye(d)]) * h
+    out.setflags(write=False)
+    return out
 
 
 def _loglik_rss2(R: np.ndarray, n: int) -> np.ndarray:
@@ -208,6 +217,8 @@ class _GainBatch(NamedTuple):
     free: np.ndarray                # (K,): G free (B+C) or G = C B0 (C)
     sensors: Callable[[np.ndarray, np.ndarray], np.ndarray]   # (th (m,), rows (m, 2)) -> C (m, 2, 2)
     wof: Callable[[np.ndarray, np.ndarray], np.ndarray]       # (C (m, 2, 2), free (m,)) -> [F | G] (m, 2, 3)
+    rows2: np.ndarray               # rows and free twice (a point and its forward difference, `_gain_jac`)
+    free2: np.ndarray
 
 
 class HypothesisBank:
@@ -463,11 +474,12 @@ class HypothesisBank:
             W["A+B"] = _lsq(Sxx, Sx1).T
         names = list(W)
         Ws = np.array([W[k] for k in names])                     # (H, 2, 3)
-        ll = _loglik_rss2(self._rss(Ws, Sxx, Sx1, S11), n)
+        R = self._rss(Ws, Sxx, Sx1, S11)
+        ll = _loglik_rss2(R, n)
         onset = len(self._pre) > 0 and self._q is not None and st.n == len(self._buf)
         if onset:   # the change point, marginalised: a uniform prior over its L + 2 places
             X = self._onset_samples()
-            ell = self._ell(X, W["none"], Ws, Ws, self._rss(Ws, Sxx, Sx1, S11) / n)
+            ell = self._ell(X, W["none"], Ws, Ws, R / n)
             ll = ll + _logsumexp(ell) - np.log(ell.shape[1])
         out = {k: v - HYPOTHESIS_DOF[k] * 0.5 * np.log(n) for k, v in zip(names, ll.tolist())}
         theta = self._theta
@@ -522,14 +534,14 @@ class HypothesisBank:
             G = np.where(fr[:, None], _profiled_g(F, S0u, S1u, Suu), Cs @ B0)
             return np.concatenate([F, G[:, :, None]], axis=2)
 
-        return _GainBatch(pairs, rows, free, sensors, wof)
+        return _GainBatch(pairs, rows, free, sensors, wof, np.vstack([rows, rows]), np.concatenate([free, free]))
 
     @staticmethod
     def _gain_jac(gb: _GainBatch, th: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Sensors, [F | G] and the forward differences -d[F | G]/d th (step 1e-6) of a batch at th (K,)."""
         K, h = len(th), 1e-6
-        Cs = gb.sensors(np.concatenate([th, th + h]), np.vstack([gb.rows, gb.rows]))
-        W = gb.wof(Cs, np.concatenate([gb.free, gb.free]))
+        Cs = gb.sensors(np.concatenate([th, th + h]), gb.rows2)
+        W = gb.wof(Cs, gb.free2)
         return Cs[:K], W[:K], (W[:K] - W[K:]) / h
 
     def _gain_fit(self, gb: _GainBatch, Sxx: np.ndarray, Sx1: np.ndarray) -> np.ndarray:
@@ -650,7 +662,7 @@ class HypothesisBank:
         """f(sensor) at th and the forward differences -d f / d th_j (d, 2, 3), step 1e-6."""
         h = 1e-6
         d = len(th)
-        Ws = f(self._sensor(fam, th + np.vstack([np.zeros(d), np.eye(d)]) * h))
+        Ws = f(self._sensor(fam, th + _steps(d, h)))
         return Ws[0], (Ws[0] - Ws[1:]) / h
 
     def _jump_steps(self, fam: str, th: np.ndarray, X: np.ndarray, Sxx: np.ndarray,
@@ -703,27 +715,32 @@ class HypothesisBank:
         def res(W: np.ndarray) -> np.ndarray:       # (H, 2, 3) -> (H, L+1, 2)
             return y1[None] - np.einsum("hab,ib->hia", W, x)
 
-        reg = logp(res(Ws))
-        # the model at the event is the same for every row: its residuals once, repeated (einsum's
-        # product for one row does not depend on the other rows: the same numbers as H copies of W0)
-        old = logp(np.repeat(res(W0[None]), H, axis=0))
-        c_old = np.concatenate([np.zeros((H, 1)), np.cumsum(old, axis=1)], axis=1)        # sum over i < j
-        c_reg = np.concatenate([np.cumsum(reg[:, ::-1], axis=1)[:, ::-1], np.zeros((H, 1))], axis=1)  # i >= j
+        r_reg = res(Ws)
+        r_old = res(W0[None])   # the model at the event is the same for every row: its residuals once
+        # (einsum's products for one entry do not depend on the other entries: the same numbers as H copies)
         if diag is None:
+            reg = logp(r_reg)
+            old = logp(np.repeat(r_old, H, axis=0))
+            c_old = np.concatenate([np.zeros((H, 1)), np.cumsum(old, axis=1)], axis=1)        # sum over i < j
+            c_reg = np.concatenate([np.cumsum(reg[:, ::-1], axis=1)[:, ::-1], np.zeros((H, 1))], axis=1)  # i >= j
             trans = reg if Wt is Ws else logp(res(Wt))
             js = np.arange(L + 1)
             ell = c_old[:, js] + trans[:, js] + c_reg[:, js + 1]
             return np.concatenate([c_reg[:, :1], ell], axis=1)
-        # row h needs column h % diag only: the transition residual at one change point j = h % diag - 1
-        # (the others stay 0 and are not read; einsum gives each entry the same products either way)
+        # row h needs column h % diag only, the change point j = h % diag - 1: its samples before j at the
+        # model at the event, the one at j at the transition, the later ones at the fit. One grid holds
+        # each row's residuals in those places (the transition's from the same products at j alone), so
+        # one density pass and the same sums in the same order as the three grids of the full form
         col = np.arange(H) % diag
         hs = np.flatnonzero(col)
         j = col[hs] - 1
-        rt = np.zeros((H, L + 1, 2))
-        rt[hs, j] = y1[j] - np.einsum("hab,hb->ha", Wt[hs], x[j])
-        trans = logp(rt)
-        out = c_reg[:, 0].copy()
-        out[hs] = c_old[hs, j] + trans[hs, j] + c_reg[hs, j + 1]
+        r = np.where((np.arange(L + 1)[None, :] < col[:, None] - 1)[:, :, None], r_old, r_reg)
+        r[hs, j] = y1[j] - np.einsum("hab,hb->ha", Wt[hs], x[j])
+        lg = logp(r)
+        c_old = np.concatenate([np.zeros((H, 1)), np.cumsum(lg, axis=1)], axis=1)          # sum over i < j
+        c_reg = np.concatenate([np.cumsum(lg[:, ::-1], axis=1)[:, ::-1], np.zeros((H, 1))], axis=1)  # i > j
+        out = c_reg[:, 0].copy()                                   # col 0: every sample at the fit
+        out[hs] = c_old[hs, j] + lg[hs, j] + c_reg[hs, j + 1]
         return out
 
     def _wc(self, cs: np.ndarray) -> np.ndarray:
