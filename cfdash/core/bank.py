@@ -132,6 +132,20 @@ _RIDGE2 = 1e-12 * np.eye(2)     # the ridge the 2 x 2 residual covariances get (
 _RIDGE2.setflags(write=False)
 
 
+@lru_cache(maxsize=32)
+def _diag_places(H: int, L: int, diag: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """For `_ell`'s rows h reading column h % diag: the rows hs with a change point in sight, their change
+    points j = h % diag - 1 and j + 1, and the mask (H, L+1, 1) of the samples before each row's j."""
+    col = np.arange(H) % diag
+    hs = np.flatnonzero(col)
+    j = col[hs] - 1
+    j1 = j + 1
+    before = (np.arange(L + 1)[None, :] < col[:, None] - 1)[:, :, None]
+    for a in (hs, j, j1, before):
+        a.setflags(write=False)
+    return hs, j, j1, before
+
+
 @lru_cache(maxsize=8)
 def _steps(d: int, h: float) -> np.ndarray:
     """The point and its d forward-difference points, as offsets (d + 1, d): [0; h I] (read-only)."""
@@ -702,11 +716,12 @@ class HypothesisBank:
         residual covariance in the window (which starts after the event's own sample)."""
         H, L = len(Ws), len(X) - 1
         x, y1 = X[:, :3], X[:, 3:]
-        S = S + _RIDGE2
-        det = S[:, 0, 0] * S[:, 1, 1] - S[:, 0, 1] * S[:, 1, 0]
-        Si = np.empty_like(S)
-        Si[:, 0, 0], Si[:, 1, 1] = S[:, 1, 1] / det, S[:, 0, 0] / det
-        Si[:, 0, 1] = Si[:, 1, 0] = -0.5 * (S[:, 0, 1] + S[:, 1, 0]) / det
+        s00, s01, s10, s11 = (S + _RIDGE2).reshape(H, 4).T
+        det = s00 * s11 - s01 * s10
+        Si = np.empty((H, 2, 2))
+        Sf = Si.reshape(H, 4)
+        Sf[:, 0], Sf[:, 3] = s11 / det, s00 / det
+        Sf[:, 1] = Sf[:, 2] = -0.5 * (s01 + s10) / det
         const = -0.5 * (np.log(det) + 2 * LOG2PI)
 
         def logp(r: np.ndarray) -> np.ndarray:      # residuals (H, L+1, 2) -> (H, L+1)
@@ -731,16 +746,14 @@ class HypothesisBank:
         # model at the event, the one at j at the transition, the later ones at the fit. One grid holds
         # each row's residuals in those places (the transition's from the same products at j alone), so
         # one density pass and the same sums in the same order as the three grids of the full form
-        col = np.arange(H) % diag
-        hs = np.flatnonzero(col)
-        j = col[hs] - 1
-        r = np.where((np.arange(L + 1)[None, :] < col[:, None] - 1)[:, :, None], r_old, r_reg)
+        hs, j, j1, before = _diag_places(H, L, diag)
+        r = np.where(before, r_old, r_reg)
         r[hs, j] = y1[j] - np.einsum("hab,hb->ha", Wt[hs], x[j])
         lg = logp(r)
         c_old = np.concatenate([np.zeros((H, 1)), np.cumsum(lg, axis=1)], axis=1)          # sum over i < j
         c_reg = np.concatenate([np.cumsum(lg[:, ::-1], axis=1)[:, ::-1], np.zeros((H, 1))], axis=1)  # i > j
         out = c_reg[:, 0].copy()                                   # col 0: every sample at the fit
-        out[hs] = c_old[hs, j] + lg[hs, j] + c_reg[hs, j + 1]
+        out[hs] = c_old[hs, j] + lg[hs, j] + c_reg[hs, j1]
         return out
 
     def _wc(self, cs: np.ndarray) -> np.ndarray:
