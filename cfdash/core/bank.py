@@ -133,6 +133,19 @@ _RIDGE2.setflags(write=False)
 
 
 @lru_cache(maxsize=32)
+def _gain_rows(pairs: tuple[tuple[str, bool], ...]) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """For one-number sensor families (family, G free): which rows of C0 each gain scales (K, 2), which
+    have G free (K,), and both twice (a point and its forward difference), read-only."""
+    rows = np.array([[1.0, 1.0] if f == "uniform" else [1.0, 0.0] if f == "channel1" else [0.0, 1.0]
+                     for f, _ in pairs])
+    free = np.array([g for _, g in pairs])
+    out = (rows, free, np.vstack([rows, rows]), np.concatenate([free, free]))
+    for a in out:
+        a.setflags(write=False)
+    return out
+
+
+@lru_cache(maxsize=32)
 def _diag_places(H: int, L: int, diag: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """For `_ell`'s rows h reading column h % diag: the rows hs with a change point in sight, their change
     points j = h % diag - 1 and j + 1, and the mask (H, L+1, 1) of the samples before each row's j."""
@@ -495,7 +508,8 @@ class HypothesisBank:
             X = self._onset_samples()
             ell = self._ell(X, W["none"], Ws, Ws, R / n)
             ll = ll + _logsumexp(ell) - np.log(ell.shape[1])
-        out = {k: v - HYPOTHESIS_DOF[k] * 0.5 * np.log(n) for k, v in zip(names, ll.tolist())}
+        log_n = np.log(n)
+        out = {k: v - HYPOTHESIS_DOF[k] * 0.5 * log_n for k, v in zip(names, ll.tolist())}
         theta = self._theta
         if "C" in hyps or "B+C" in hyps:
             # the sensor hypotheses are mixtures of sub-families (uniform prior over them): for C a general
@@ -535,9 +549,7 @@ class HypothesisBank:
         """The one-number sub-families `pairs` (a uniform or one channel's gain, with G = C B0 or G free)
         as one batch: which rows of C0 the gain scales, which have G free, and their sensors and [F | G]."""
         C0, A0, B0 = self._C0, self._A0, self._B0
-        rows = np.array([[1.0, 1.0] if f == "uniform" else [1.0, 0.0] if f == "channel1" else [0.0, 1.0]
-                         for f, _ in pairs])
-        free = np.array([g for _, g in pairs])
+        rows, free, rows2, free2 = _gain_rows(tuple(pairs))
         S0u, S1u, Suu = Sxx[:2, 2], Sx1[2], max(float(Sxx[2, 2]), 1e-12)
 
         def sensors(th: np.ndarray, r: np.ndarray) -> np.ndarray:    # th (m,), r (m, 2) -> (m, 2, 2)
@@ -548,7 +560,7 @@ class HypothesisBank:
             G = np.where(fr[:, None], _profiled_g(F, S0u, S1u, Suu), Cs @ B0)
             return np.concatenate([F, G[:, :, None]], axis=2)
 
-        return _GainBatch(pairs, rows, free, sensors, wof, np.vstack([rows, rows]), np.concatenate([free, free]))
+        return _GainBatch(pairs, rows, free, sensors, wof, rows2, free2)
 
     @staticmethod
     def _gain_jac(gb: _GainBatch, th: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
