@@ -7,7 +7,8 @@ Prints one row per controller. The figures come from the `timing` block of each 
 column is the thread CPU time of the whole loop.step (plant and record included): it does not count
 the time the thread waited for a core, so it is the load-robust figure on a shared machine.
 The ratio to an independent nominal MPC of the same plant, measured in the same process, is
-`benchmarks/side_by_side.py` (beside this file).
+`benchmarks/side_by_side.py` (beside this file); the structural bank's refit, the cf tail, alone and against a
+base tree: `benchmarks/bank_fit_ab.py`.
 """
 
 from __future__ import annotations
