@@ -132,6 +132,13 @@ _RIDGE2 = 1e-12 * np.eye(2)     # the ridge the 2 x 2 residual covariances get (
 _RIDGE2.setflags(write=False)
 
 
+def _per_sample(W: np.ndarray, x: np.ndarray) -> np.ndarray:
+    """W_h x_i for W (H, a, b) and x (n, b): (H, n, a), == einsum("hab,ib->hia") entry for entry. einsum
+    writes the a-by-n layout 4x faster (18 -> 4 us at H = 30, n = 9) with the same products and sums
+    (the same numbers in every one of 2000 random cases); the result is its transposed view."""
+    return np.einsum("hab,ib->hai", W, x).transpose(0, 2, 1)
+
+
 @lru_cache(maxsize=32)
 def _gain_rows(pairs: tuple[tuple[str, bool], ...]) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """For one-number sensor families (family, G free): which rows of C0 each gain scales (K, 2), which
@@ -606,8 +613,8 @@ class HypothesisBank:
         Wt = self._wt(Cs)
         Mt = (Wt - self._wt(gb.sensors(th + h, rows))) / h
         x, y1 = X[:, :3], X[:, 3:]
-        J = np.einsum("kab,ib->kia", Mt, x)                                     # (K, L+1, 2)
-        r = y1[None] - np.einsum("kab,ib->kia", Wt, x)
+        J = _per_sample(Mt, x)                                                  # (K, L+1, 2)
+        r = y1[None] - _per_sample(Wt, x)
         with np.errstate(all="ignore"):
             step = -(Jtr[:, None] + (J * r).sum(axis=2)) / (JtJ[:, None] + (J * J).sum(axis=2))
         step[~np.isfinite(step)] = 0.0
@@ -740,7 +747,7 @@ class HypothesisBank:
             return const[:, None] - 0.5 * np.einsum("hia,hab,hib->hi", r, Si, r)
 
         def res(W: np.ndarray) -> np.ndarray:       # (H, 2, 3) -> (H, L+1, 2)
-            return y1[None] - np.einsum("hab,ib->hia", W, x)
+            return y1[None] - _per_sample(W, x)
 
         r_reg = res(Ws)
         r_old = res(W0[None])   # the model at the event is the same for every row: its residuals once
