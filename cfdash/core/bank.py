@@ -64,6 +64,7 @@ from __future__ import annotations
 from collections import deque
 from collections.abc import Callable, Generator
 from dataclasses import dataclass
+from functools import lru_cache
 from typing import NamedTuple
 
 import numpy as np
@@ -127,9 +128,55 @@ def gaussian_loglik(res: np.ndarray) -> float:
     return -0.5 * n * (float(np.linalg.slogdet(S)[1]) + p * (1.0 + LOG2PI))
 
 
+_RIDGE2 = 1e-12 * np.eye(2)     # the ridge the 2 x 2 residual covariances get (one constant, read-only)
+_RIDGE2.setflags(write=False)
+
+
+def _per_sample(W: np.ndarray, x: np.ndarray) -> np.ndarray:
+    """W_h x_i for W (H, a, b) and x (n, b): (H, n, a), == einsum("hab,ib->hia") entry for entry. einsum
+    writes the a-by-n layout 4x faster (18 -> 4 us at H = 30, n = 9) with the same products and sums
+    (the same numbers in every one of 2000 random cases); the result is its transposed view."""
+    return np.einsum("hab,ib->hai", W, x).transpose(0, 2, 1)
+
+
+@lru_cache(maxsize=32)
+def _gain_rows(pairs: tuple[tuple[str, bool], ...]) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """For one-number sensor families (family, G free): which rows of C0 each gain scales (K, 2), which
+    have G free (K,), and both twice (a point and its forward difference), read-only."""
+    rows = np.array([[1.0, 1.0] if f == "uniform" else [1.0, 0.0] if f == "channel1" else [0.0, 1.0]
+                     for f, _ in pairs])
+    free = np.array([g for _, g in pairs])
+    out = (rows, free, np.vstack([rows, rows]), np.concatenate([free, free]))
+    for a in out:
+        a.setflags(write=False)
+    return out
+
+
+@lru_cache(maxsize=32)
+def _diag_places(H: int, L: int, diag: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """For `_ell`'s rows h reading column h % diag: the rows hs with a change point in sight, their change
+    points j = h % diag - 1 and j + 1, and the mask (H, L+1, 1) of the samples before each row's j."""
+    col = np.arange(H) % diag
+    hs = np.flatnonzero(col)
+    j = col[hs] - 1
+    j1 = j + 1
+    before = (np.arange(L + 1)[None, :] < col[:, None] - 1)[:, :, None]
+    for a in (hs, j, j1, before):
+        a.setflags(write=False)
+    return hs, j, j1, before
+
+
+@lru_cache(maxsize=8)
+def _steps(d: int, h: float) -> np.ndarray:
+    """The point and its d forward-difference points, as offsets (d + 1, d): [0; h I] (read-only)."""
+    out = np.vstack([np.zeros(d), np.eye(d)]) * h
+    out.setflags(write=False)
+    return out
+
+
 def _loglik_rss2(R: np.ndarray, n: int) -> np.ndarray:
     """`gaussian_loglik` of 2-D residuals from their sums of outer products R = res^T res (H, 2, 2)."""
-    S = R / n + 1e-12 * np.eye(2)
+    S = R / n + _RIDGE2
     det = S[:, 0, 0] * S[:, 1, 1] - S[:, 0, 1] * S[:, 1, 0]
     bad = ~(det > 0)
     if bad.any():   # not positive definite by rounding: the general log-determinant
@@ -194,6 +241,18 @@ class WindowStats(NamedTuple):
     def of(y0: np.ndarray, u: np.ndarray, y1: np.ndarray) -> WindowStats:
         W = np.column_stack([y0, u, y1])
         return WindowStats(W.T @ W, len(u))
+
+
+class _GainBatch(NamedTuple):
+    """A batch of one-number sensor sub-families (`HypothesisBank._gain_batch`)."""
+
+    pairs: list[tuple[str, bool]]   # (family, G free)
+    rows: np.ndarray                # (K, 2): which rows of C0 each gain scales
+    free: np.ndarray                # (K,): G free (B+C) or G = C B0 (C)
+    sensors: Callable[[np.ndarray, np.ndarray], np.ndarray]   # (th (m,), rows (m, 2)) -> C (m, 2, 2)
+    wof: Callable[[np.ndarray, np.ndarray], np.ndarray]       # (C (m, 2, 2), free (m,)) -> [F | G] (m, 2, 3)
+    rows2: np.ndarray               # rows and free twice (a point and its forward difference, `_gain_jac`)
+    free2: np.ndarray
 
 
 class HypothesisBank:
@@ -449,13 +508,15 @@ class HypothesisBank:
             W["A+B"] = _lsq(Sxx, Sx1).T
         names = list(W)
         Ws = np.array([W[k] for k in names])                     # (H, 2, 3)
-        ll = _loglik_rss2(self._rss(Ws, Sxx, Sx1, S11), n)
+        R = self._rss(Ws, Sxx, Sx1, S11)
+        ll = _loglik_rss2(R, n)
         onset = len(self._pre) > 0 and self._q is not None and st.n == len(self._buf)
         if onset:   # the change point, marginalised: a uniform prior over its L + 2 places
             X = self._onset_samples()
-            ell = self._ell(X, W["none"], Ws, Ws, self._rss(Ws, Sxx, Sx1, S11) / n)
+            ell = self._ell(X, W["none"], Ws, Ws, R / n)
             ll = ll + _logsumexp(ell) - np.log(ell.shape[1])
-        out = {k: v - HYPOTHESIS_DOF[k] * 0.5 * np.log(n) for k, v in zip(names, ll.tolist())}
+        log_n = np.log(n)
+        out = {k: v - HYPOTHESIS_DOF[k] * 0.5 * log_n for k, v in zip(names, ll.tolist())}
         theta = self._theta
         if "C" in hyps or "B+C" in hyps:
             # the sensor hypotheses are mixtures of sub-families (uniform prior over them): for C a general
@@ -465,14 +526,20 @@ class HypothesisBank:
             ctx = (X if onset else None, W["none"], Sxx, Sx1, S11, n)
             gains = tuple(f for f in self.cfg.sensor_families if f != "full")
             fam_sc: dict[tuple[str, bool], float] = {}
-            if "full" in self.cfg.sensor_families and "C" in hyps:
-                yield
-                fam_sc[("full", False)] = self._sensor_score("full", False, *ctx)
+            # the one-number families' window fits (Gauss-Newton) in this first part, their scores (jump
+            # steps, onset) in the last two: the parts cost about the same (the numbers do not move)
+            batches = []
             for hyp, free_g in (("C", False), ("B+C", True)):
                 pairs = [(f, free_g) for f in gains if hyp in hyps]
                 if pairs:
-                    yield
-                    fam_sc.update(zip(pairs, self._gain_scores(pairs, *ctx).tolist()))
+                    gb = self._gain_batch(pairs, Sxx, Sx1)
+                    batches.append((gb, self._gain_fit(gb, Sxx, Sx1)))
+            if "full" in self.cfg.sensor_families and "C" in hyps:
+                yield
+                fam_sc[("full", False)] = self._sensor_score("full", False, *ctx)
+            for gb, th in batches:
+                yield
+                fam_sc.update(zip(gb.pairs, self._gain_scores(gb, th, *ctx).tolist()))
             if self._theta is not theta:    # the bank restarted meanwhile: these fits are stale
                 return {}
             for hyp, free_g in (("C", False), ("B+C", True)):
@@ -485,18 +552,12 @@ class HypothesisBank:
                 out[hyp] = float(_logsumexp(sc[None])[0] - np.log(len(sc))) - self.cfg.c_prior
         return out
 
-    def _gain_scores(self, pairs: list[tuple[str, bool]], X: np.ndarray | None, W0: np.ndarray,
-                     Sxx: np.ndarray, Sx1: np.ndarray, S11: np.ndarray, n: int) -> np.ndarray:
-        """`_sensor_score` of the one-number sub-families (a uniform or one channel's gain, with G = C B0
-        or G free), all at once: the same Gauss-Newton, jump steps and onset as there, batched."""
-        K = len(pairs)
+    def _gain_batch(self, pairs: list[tuple[str, bool]], Sxx: np.ndarray, Sx1: np.ndarray) -> _GainBatch:
+        """The one-number sub-families `pairs` (a uniform or one channel's gain, with G = C B0 or G free)
+        as one batch: which rows of C0 the gain scales, which have G free, and their sensors and [F | G]."""
         C0, A0, B0 = self._C0, self._A0, self._B0
-        rows = np.array([[1.0, 1.0] if f == "uniform" else [1.0, 0.0] if f == "channel1" else [0.0, 1.0]
-                         for f, _ in pairs])                     # which rows of C0 the gain scales
-        free = np.array([g for _, g in pairs])
+        rows, free, rows2, free2 = _gain_rows(tuple(pairs))
         S0u, S1u, Suu = Sxx[:2, 2], Sx1[2], max(float(Sxx[2, 2]), 1e-12)
-        S1x = Sx1.T
-        h = 1e-6
 
         def sensors(th: np.ndarray, r: np.ndarray) -> np.ndarray:    # th (m,), r (m, 2) -> (m, 2, 2)
             return (1.0 + r * (th[:, None] - 1.0))[:, :, None] * C0[None]
@@ -506,16 +567,24 @@ class HypothesisBank:
             G = np.where(fr[:, None], _profiled_g(F, S0u, S1u, Suu), Cs @ B0)
             return np.concatenate([F, G[:, :, None]], axis=2)
 
-        def jac(th: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-            Cs = sensors(np.concatenate([th, th + h]), np.vstack([rows, rows]))
-            W = wof(Cs, np.concatenate([free, free]))
-            return Cs[:K], W[:K], (W[:K] - W[K:]) / h
+        return _GainBatch(pairs, rows, free, sensors, wof, rows2, free2)
 
-        keys = [("B+C:" if g else "") + f for f, g in pairs]
+    @staticmethod
+    def _gain_jac(gb: _GainBatch, th: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Sensors, [F | G] and the forward differences -d[F | G]/d th (step 1e-6) of a batch at th (K,)."""
+        K, h = len(th), 1e-6
+        Cs = gb.sensors(np.concatenate([th, th + h]), gb.rows2)
+        W = gb.wof(Cs, gb.free2)
+        return Cs[:K], W[:K], (W[:K] - W[K:]) / h
+
+    def _gain_fit(self, gb: _GainBatch, Sxx: np.ndarray, Sx1: np.ndarray) -> np.ndarray:
+        """The batch's window fits th (K,): Gauss-Newton as `_gauss_newton`, warm-started, stored."""
+        keys = [("B+C:" if g else "") + f for f, g in gb.pairs]
         known = [self._theta.get(k) for k in keys]
         th = np.array([1.0 if v is None else float(v[0]) for v in known])
+        S1x = Sx1.T
         for _ in range(self.cfg.gn_iters if any(v is None for v in known) else self.cfg.warm_iters):
-            _, W, Ms = jac(th)
+            _, W, Ms = self._gain_jac(gb, th)
             JtJ = np.einsum("kab,kab->k", Ms, Ms @ Sxx)
             Jtr = np.einsum("kab,kab->k", Ms, S1x[None] - W @ Sxx)
             with np.errstate(all="ignore"):
@@ -523,30 +592,39 @@ class HypothesisBank:
             th[~(np.isfinite(th) & (np.abs(th) > 1e-3))] = 1.0     # keep C invertible
         for k, v in zip(keys, th.tolist()):
             self._theta[k] = np.array([v])
+        return th
+
+    def _gain_scores(self, gb: _GainBatch, th: np.ndarray, X: np.ndarray | None, W0: np.ndarray,
+                     Sxx: np.ndarray, Sx1: np.ndarray, S11: np.ndarray, n: int) -> np.ndarray:
+        """`_sensor_score` of a batch of one-number sub-families from their window fits th (`_gain_fit`),
+        all at once: the same jump steps and onset as there, batched."""
+        K = len(th)
+        rows, free = gb.rows, gb.free
+        S1x = Sx1.T
+        h = 1e-6
         pen = (1.0 + 2.0 * free) * 0.5 * np.log(n)
         if X is None:
-            Cs, W, _ = jac(th)
+            Cs, W, _ = self._gain_jac(gb, th)
             return _loglik_rss2(self._rss(W, Sxx, Sx1, S11), n) - pen
         # the jump steps: one Gauss-Newton step per change point j on the window plus the jump at j
-        Cs, W, Ms = jac(th)
+        Cs, W, Ms = self._gain_jac(gb, th)
         JtJ = np.einsum("kab,kab->k", Ms, Ms @ Sxx)
         Jtr = np.einsum("kab,kab->k", Ms, S1x[None] - W @ Sxx)
         Wt = self._wt(Cs)
-        Mt = (Wt - self._wt(sensors(th + h, rows))) / h
+        Mt = (Wt - self._wt(gb.sensors(th + h, rows))) / h
         x, y1 = X[:, :3], X[:, 3:]
-        J = np.einsum("kab,ib->kia", Mt, x)                                     # (K, L+1, 2)
-        r = y1[None] - np.einsum("kab,ib->kia", Wt, x)
+        J = _per_sample(Mt, x)                                                  # (K, L+1, 2)
+        r = y1[None] - _per_sample(Wt, x)
         with np.errstate(all="ignore"):
             step = -(Jtr[:, None] + (J * r).sum(axis=2)) / (JtJ[:, None] + (J * J).sum(axis=2))
         step[~np.isfinite(step)] = 0.0
         ths = np.concatenate([th[:, None], th[:, None] + step], axis=1)         # (K, L+2)
         m = ths.shape[1]
-        Cs = sensors(ths.ravel(), np.repeat(rows, m, axis=0))
-        Wc, Wt = wof(Cs, np.repeat(free, m)), self._wt(Cs)
+        Cs = gb.sensors(ths.ravel(), np.repeat(rows, m, axis=0))
+        Wc, Wt = gb.wof(Cs, np.repeat(free, m)), self._wt(Cs)
         R = self._rss(Wc, Sxx, Sx1, S11)
-        ell = self._ell(X, W0, Wc, Wt, R / n)                                   # (K m, m)
-        idx = np.arange(K * m)
-        lc = (_loglik_rss2(R, n) + ell[idx, idx % m]).reshape(K, m)
+        ell = self._ell(X, W0, Wc, Wt, R / n, diag=m)                           # (K m,): ell[h, h % m]
+        lc = (_loglik_rss2(R, n) + ell).reshape(K, m)
         return _logsumexp(lc) - np.log(m) - pen
 
     def _sensor_score(self, fam: str, free_g: bool, X: np.ndarray | None, W0: np.ndarray, Sxx: np.ndarray,
@@ -562,9 +640,7 @@ class HypothesisBank:
             Cs = self._sensor(fam, ths)
             Wc, Wt = f(Cs), self._wt(Cs)
             R = self._rss(Wc, Sxx, Sx1, S11)
-            ell = self._ell(X, W0, Wc, Wt, R / n)                                  # (L+2, L+2)
-            k = np.arange(len(ths))
-            lc = _loglik_rss2(R, n) + ell[k, k]
+            lc = _loglik_rss2(R, n) + self._ell(X, W0, Wc, Wt, R / n, diag=len(ths))   # ell[k, k]
             sc = float(_logsumexp(lc[None])[0] - np.log(len(ths)))
         else:
             Wc = f(self._sensor(fam, th[None]))
@@ -619,7 +695,7 @@ class HypothesisBank:
         """f(sensor) at th and the forward differences -d f / d th_j (d, 2, 3), step 1e-6."""
         h = 1e-6
         d = len(th)
-        Ws = f(self._sensor(fam, th + np.vstack([np.zeros(d), np.eye(d)]) * h))
+        Ws = f(self._sensor(fam, th + _steps(d, h)))
         return Ws[0], (Ws[0] - Ws[1:]) / h
 
     def _jump_steps(self, fam: str, th: np.ndarray, X: np.ndarray, Sxx: np.ndarray,
@@ -644,7 +720,8 @@ class HypothesisBank:
         return step
 
     @staticmethod
-    def _ell(X: np.ndarray, W0: np.ndarray, Ws: np.ndarray, Wt: np.ndarray, S: np.ndarray) -> np.ndarray:
+    def _ell(X: np.ndarray, W0: np.ndarray, Ws: np.ndarray, Wt: np.ndarray, S: np.ndarray,
+             diag: int | None = None) -> np.ndarray:
         """Log densities (H, L+2) of the samples around the onset for each change point.
 
         The window fits above see only samples from after the event, where a sensor change C and an
@@ -658,24 +735,45 @@ class HypothesisBank:
         residual covariance in the window (which starts after the event's own sample)."""
         H, L = len(Ws), len(X) - 1
         x, y1 = X[:, :3], X[:, 3:]
-        S = S + 1e-12 * np.eye(2)
-        det = S[:, 0, 0] * S[:, 1, 1] - S[:, 0, 1] * S[:, 1, 0]
-        Si = np.empty_like(S)
-        Si[:, 0, 0], Si[:, 1, 1] = S[:, 1, 1] / det, S[:, 0, 0] / det
-        Si[:, 0, 1] = Si[:, 1, 0] = -0.5 * (S[:, 0, 1] + S[:, 1, 0]) / det
+        s00, s01, s10, s11 = (S + _RIDGE2).reshape(H, 4).T
+        det = s00 * s11 - s01 * s10
+        Si = np.empty((H, 2, 2))
+        Sf = Si.reshape(H, 4)
+        Sf[:, 0], Sf[:, 3] = s11 / det, s00 / det
+        Sf[:, 1] = Sf[:, 2] = -0.5 * (s01 + s10) / det
         const = -0.5 * (np.log(det) + 2 * LOG2PI)
 
-        def logp(W: np.ndarray) -> np.ndarray:      # (H, 2, 3) -> (H, L+1)
-            r = y1[None] - np.einsum("hab,ib->hia", W, x)
+        def logp(r: np.ndarray) -> np.ndarray:      # residuals (H, L+1, 2) -> (H, L+1)
             return const[:, None] - 0.5 * np.einsum("hia,hab,hib->hi", r, Si, r)
 
-        reg, trans = logp(Ws), logp(Wt)
-        old = logp(np.broadcast_to(W0, Ws.shape))
-        c_old = np.concatenate([np.zeros((H, 1)), np.cumsum(old, axis=1)], axis=1)        # sum over i < j
-        c_reg = np.concatenate([np.cumsum(reg[:, ::-1], axis=1)[:, ::-1], np.zeros((H, 1))], axis=1)  # i >= j
-        js = np.arange(L + 1)
-        ell = c_old[:, js] + trans[:, js] + c_reg[:, js + 1]
-        return np.concatenate([c_reg[:, :1], ell], axis=1)
+        def res(W: np.ndarray) -> np.ndarray:       # (H, 2, 3) -> (H, L+1, 2)
+            return y1[None] - _per_sample(W, x)
+
+        r_reg = res(Ws)
+        r_old = res(W0[None])   # the model at the event is the same for every row: its residuals once
+        # (einsum's products for one entry do not depend on the other entries: the same numbers as H copies)
+        if diag is None:
+            reg = logp(r_reg)
+            old = logp(np.repeat(r_old, H, axis=0))
+            c_old = np.concatenate([np.zeros((H, 1)), np.cumsum(old, axis=1)], axis=1)        # sum over i < j
+            c_reg = np.concatenate([np.cumsum(reg[:, ::-1], axis=1)[:, ::-1], np.zeros((H, 1))], axis=1)  # i >= j
+            trans = reg if Wt is Ws else logp(res(Wt))
+            js = np.arange(L + 1)
+            ell = c_old[:, js] + trans[:, js] + c_reg[:, js + 1]
+            return np.concatenate([c_reg[:, :1], ell], axis=1)
+        # row h needs column h % diag only, the change point j = h % diag - 1: its samples before j at the
+        # model at the event, the one at j at the transition, the later ones at the fit. One grid holds
+        # each row's residuals in those places (the transition's from the same products at j alone), so
+        # one density pass and the same sums in the same order as the three grids of the full form
+        hs, j, j1, before = _diag_places(H, L, diag)
+        r = np.where(before, r_old, r_reg)
+        r[hs, j] = y1[j] - np.einsum("hab,hb->ha", Wt[hs], x[j])
+        lg = logp(r)
+        c_old = np.concatenate([np.zeros((H, 1)), np.cumsum(lg, axis=1)], axis=1)          # sum over i < j
+        c_reg = np.concatenate([np.cumsum(lg[:, ::-1], axis=1)[:, ::-1], np.zeros((H, 1))], axis=1)  # i > j
+        out = c_reg[:, 0].copy()                                   # col 0: every sample at the fit
+        out[hs] = c_old[hs, j] + lg[hs, j] + c_reg[hs, j1]
+        return out
 
     def _wc(self, cs: np.ndarray) -> np.ndarray:
         """[F | G] (k, 2, 3) of the sensor hypothesis for C (k, 2, 2) or c (k, 4): F = C A0 C^-1, G = C B0."""
