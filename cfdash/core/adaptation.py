@@ -168,7 +168,8 @@ def rate_limit(step: np.ndarray, epsilon: float) -> tuple[np.ndarray, float, boo
 def adapt_step(cfg: AdaptConfig, prior: AdaptPrior, state: AdaptState, model: LatentModel, belief: Belief,
                u: float, y: np.ndarray, t: int, t_event: int, s_norm: float,
                active: tuple[str, ...] | None = None, anchor: np.ndarray | None = None,
-               goal: np.ndarray | None = None, revert: bool = False) -> AdaptResult:
+               goal: np.ndarray | None = None, revert: bool = False,
+               basis: np.ndarray | None = None) -> AdaptResult:
     """One adaptation step at time t (belief over z_t, input u_t, observation y = o[t+1]).
     `goal` (p,), where given: the active blocks move toward it (the structural bank's batch fit)
     instead of along the Gauss-Newton direction, within the same step size and rate limit.
@@ -212,7 +213,10 @@ def adapt_step(cfg: AdaptConfig, prior: AdaptPrior, state: AdaptState, model: La
         elif len(ia):
             Fa = F[ix] + lam_diag
             ga = score[ia] - lam_a * (theta[ia] - theta0_a)  # type: ignore[index]
-            delta[ia] = _solve(Fa, ga)
+            if basis is None:
+                delta[ia] = _solve(Fa, ga)
+            else:   # Gauss-Newton within the span of basis' columns (len(ia), k)
+                delta[ia] = basis @ np.linalg.solve(basis.T @ Fa @ basis, basis.T @ ga)
     eta, alpha = step_size(cfg, t, t_event, s_norm)
     if revert:
         delta, alpha = prior.theta0 - theta, 1.0

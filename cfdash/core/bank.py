@@ -280,6 +280,9 @@ class HypothesisBank:
         # than any step, so no hold)
         self._surprised_at = 10**9
         self._hold = False
+        # the best-scoring sub-family of each sensor hypothesis at the latest fit ("full", "uniform",
+        # "channel1", "channel2"): the controller adapts C within it (`Controller._structure`)
+        self.sensor_family: dict[str, str] = {}
         self._A0 = self._C0 = np.eye(2)
         self._B0 = np.zeros(2)
         self._A0C0i = np.eye(2)
@@ -351,6 +354,7 @@ class HypothesisBank:
         self._c_est = self._C0.copy()
         self._theta = {}
         self._family_scores = {}
+        self.sensor_family = {}
         self._scores = {}
         self._k = 0
         if not self.open:
@@ -547,6 +551,7 @@ class HypothesisBank:
                 if hyp not in hyps or not fams:
                     continue
                 sc = np.array([fam_sc[(f, free_g)] for f in fams])
+                self.sensor_family[hyp] = fams[int(np.argmax(sc))]
                 if hyp == "C":
                     self._family_scores = dict(zip(fams, sc.tolist()))
                 out[hyp] = float(_logsumexp(sc[None])[0] - np.log(len(sc))) - self.cfg.c_prior

@@ -246,6 +246,38 @@ class Controller:
                 goal[ia] += dA.ravel()
         return bank.active(), anchor, goal
 
+    def _sensor_basis(self, active: tuple[str, ...] | None) -> np.ndarray | None:
+        """While "B+C" wins with a one-number sensor family (a uniform gain, or one channel's gain), the C
+        block adapts within that family: its one free direction scales the observation rows the family
+        scales, from where they stood at the event; B keeps both its directions. That is the 3 numbers
+        the bank scored (B+C's k), not the 6 of B and C: with G free, the other 3 directions of C are not
+        seen in output space, and the gradient let them wander (tuning/combined-bc-constant seed 0:
+        C -> [[1.78, 0.23], [-0.53, 1.30]] by t = 400 for a true diag(1, 0.5)). A sensor change alone (C)
+        keeps all its directions: with G = C B0 the data see them. The restriction lasts while the bank is
+        open (its family fit current); once it closes, the gradient has every direction again. Kept after
+        the bank closes too (tried), the same case's x1 RMSE went 0.091 -> 0.076 but its cost_post 1.065 ->
+        1.149 (the deep model's above the oracle's), with the one-channel gain still 0.7 for a true 0.5: a
+        constant reference excites it poorly. None (every direction) otherwise."""
+        bank, prior = self.bank, self.prior
+        if (bank is None or prior is None or not active or bank.winner != "B+C" or not bank.open
+                or bank.anchor is None):
+            return None
+        fam = bank.sensor_family.get("B+C")
+        if fam not in ("uniform", "channel1", "channel2"):
+            return None
+        rows = self.model.output_rows()
+        pick = range(len(rows)) if fam == "uniform" else [int(fam[-1]) - 1]
+        v = np.zeros(len(prior.theta0))
+        for i in pick:
+            v[rows[i]] = bank.anchor[rows[i]]
+        ia = prior.indices(active)
+        in_c = np.zeros(len(v), bool)
+        in_c[prior.blocks["C"]] = True
+        eye = np.eye(len(ia))
+        cols = [eye[:, k] for k, j in enumerate(ia) if not in_c[j]]
+        cols.append(v[ia])
+        return np.array(cols).T
+
     def _recover(self, b: Belief, ref: np.ndarray) -> tuple[QPResult, np.ndarray]:
         """The way out of an input lock-up (state outside the box, |u| at its bound for `lockup_steps`
         steps): the short horizon sees only that pushing harder shrinks the violation now; a plan over
@@ -287,7 +319,8 @@ class Controller:
         if self.adapt_cfg is not None and self.prior is not None and self.belief is not None:
             active, anchor, goal = self._structure(t, y, s)
             res = adapt_step(self.adapt_cfg, self.prior, self.adapt_state, m, self.belief, self.u_prev, y,
-                             t - 1, self.t_event, s.norm, active, anchor, goal, revert=self.reverting)
+                             t - 1, self.t_event, s.norm, active, anchor, goal, revert=self.reverting,
+                             basis=self._sensor_basis(active))
             m.set_params(res.theta)
             pred = predict(m, self.belief, self.u_prev, t - 1)   # the predictive under theta[t+1]
             gain = kalman_gain(pred) if res.sens is not None else None   # shared with the update below

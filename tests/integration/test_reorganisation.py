@@ -88,3 +88,36 @@ def test_no_shift_no_reorganisation_in_closed_loop():
         hyps: set[str | None] = set()
         registry.make_loop(sc, "cf", seed=0, sinks=[lambda r, h=hyps: h.add(r.hypothesis)], plan_in_record=False).run()
         assert hyps == {"none"}, (name, hyps)
+
+
+def test_b_plus_c_adapts_the_sensor_only_within_its_one_number_family():
+    """tuning/combined-bc-constant (B -> 0.6 B, C -> diag(1, 0.5) at t = 300): while B+C wins with a
+    one-channel or uniform sensor family and the bank is open, C moves only by scaling the rows that family
+    scales, from where they stood at the event (B freely), and stays nearer the true sensor than the
+    unrestricted gradient took it (which let C's unseen directions wander: C[1, 0] to -0.53 by t = 400)."""
+    sc = load_scenario_file(str(SUITE / "combined-bc-constant.json"))
+    loop = registry.make_loop(sc, "cf", "linear", 0, [], plan_in_record=False)
+    ctrl = loop.ctrl
+    sl = ctrl.prior.blocks["C"]
+    checked = 0
+    while loop.t < 600:
+        loop.step()
+        bank = ctrl.bank
+        fam = bank.sensor_family.get("B+C")
+        if bank.winner == "B+C" and bank.open and fam in ("uniform", "channel1", "channel2"):
+            C = ctrl.model.get_params()[sl].reshape(2, 2)
+            C0 = bank.anchor[sl].reshape(2, 2)
+            rows = [0, 1] if fam == "uniform" else [int(fam[-1]) - 1]
+            for i in range(2):
+                if i not in rows:
+                    np.testing.assert_allclose(C[i], C0[i], atol=1e-12)     # an unscaled row holds
+            g = [float(C[i] @ C0[i] / (C0[i] @ C0[i])) for i in rows]
+            np.testing.assert_allclose(C[rows], np.array(g)[:, None] * C0[rows], atol=1e-9)
+            if fam == "uniform":
+                assert abs(g[0] - g[1]) < 1e-9
+            checked += 1
+        if loop.t == 400:
+            C400 = ctrl.model.get_params()[sl].reshape(2, 2)
+    assert checked > 100
+    # by t = 400 the unrestricted gradient had C at [[1.78, 0.23], [-0.53, 1.30]]
+    assert np.abs(C400 - np.diag([1.0, 0.5])).max() < 0.4, C400

@@ -311,3 +311,27 @@ def test_revert_returns_to_theta0_in_a_straight_line_at_the_rate_limit(rate_limi
         assert res.report.drift == pytest.approx(min(0.01, remaining) if rate_limit_on else remaining, rel=1e-12)
         m.set_params(res.theta)
     np.testing.assert_allclose(m.get_params(), prior.theta0, atol=1e-15)
+
+
+def test_a_basis_restricts_the_step_to_its_span_and_is_gauss_newton_there():
+    """basis T (active indices x k): delta_active = T (T' (F + Lambda) T)^-1 T' g, the Gauss-Newton step
+    in the coordinates of T; nothing moves outside its span (here: B free, C along one direction)."""
+    cfg, prior, m, b, u, y = _setup(rate_limit=False, recursive=False)
+    free = adapt_step(cfg, prior, AdaptState(), m, b, u, y, 0, 0, 0.0, active=("B", "C"))
+    ia = prior.indices(("B", "C"))                       # 4, 5 (B) and 6..9 (C)
+    v = np.zeros(len(ia))
+    v[2:4] = m.get_params()[6:8]                         # scale C's first row
+    T = np.column_stack([np.eye(len(ia))[:, 0], np.eye(len(ia))[:, 1], v])
+    res = adapt_step(cfg, prior, AdaptState(), m, b, u, y, 0, 0, 0.0, active=("B", "C"), basis=T)
+    step = (res.theta - m.get_params())[ia] / res.report.alpha
+    coef = np.linalg.lstsq(T, step, rcond=None)[0]
+    np.testing.assert_allclose(T @ coef, step, atol=1e-12)          # in the span
+    assert np.all(res.theta[[8, 9]] == m.get_params()[[8, 9]])      # C's second row holds
+    # the reduced normal equations, by hand from the model's Jacobian: T' (F + L) T coef = T' g
+    gi = m.pred_loglik_grad(b, u, y, 0, full=False)
+    Sinv = np.linalg.inv(gi.o_cov)
+    F = gi.jac.T @ Sinv @ gi.jac
+    g = gi.jac.T @ Sinv @ gi.innov - LAM * (m.get_params() - prior.theta0)
+    Fa, ga = F[np.ix_(ia, ia)] + np.diag(LAM[ia]), g[ia]
+    np.testing.assert_allclose(T.T @ Fa @ T @ coef, T.T @ ga, rtol=1e-9, atol=1e-12)
+    assert not np.allclose(step, (free.theta - m.get_params())[ia] / free.report.alpha)

@@ -182,6 +182,13 @@ class LatentModel(ABC):
         """(A, B, C) of the model in output-space terms, for the structural bank."""
         raise NotImplementedError
 
+    def output_rows(self) -> list[np.ndarray]:
+        """For each output channel i, the indices of theta (in the "C" block) that scale it: multiplying
+        them by g multiplies that channel's predicted observation by g. Default: the C block is the
+        (ny, k) observation map, row-major."""
+        sl = self.param_blocks()["C"]
+        return list(np.arange(sl.start, sl.stop).reshape(self.ny, -1))
+
     def adapt_config(self, base: AdaptConfigLike) -> AdaptConfigLike:
         """A family may rescale the shared adaptation settings for its own theta (default: unchanged)."""
         return base

@@ -338,6 +338,14 @@ class DeepModel(LatentModel):
     def param_blocks(self) -> dict[str, slice]:
         return dict(self._blocks)
 
+    def output_rows(self) -> list[np.ndarray]:
+        """'skip': the rows of the skip map K (the default layout); 'head': row i of the head's last layer
+        and its bias i (W3[:ny] row-major, then b3[:ny])."""
+        if self.adapt == "skip":
+            return super().output_rows()
+        off, H, ny = self._blocks["C"].start, self.hidden, self.ny
+        return [np.r_[off + i * H + np.arange(H), off + ny * H + i] for i in range(ny)]
+
     def adapt_config(self, base):
         """The shared AdaptConfig works unchanged for 'skip' (same blocks and scale as the linear
         model's theta); the 'head' subset has ~13x more numbers, so its prior is made stronger."""
