@@ -79,6 +79,8 @@ HYPOTHESIS_BLOCKS: dict[str, tuple[str, ...]] = {
 HYPOTHESIS_DOF: dict[str, int] = {"none": 0, "gain": 1, "B": 2, "A": 4, "C": 4, "A+B": 6, "B+C": 3}
 #: the sensor hypothesis' sub-families -> their free numbers (C is their mixture)
 SENSOR_FAMILIES: dict[str, int] = {"full": 4, "uniform": 1, "channel1": 1, "channel2": 1}
+#: the one-number sensor sub-families -> the output rows (of C0) their gain scales
+GAIN_ROWS: dict[str, tuple[int, ...]] = {"uniform": (0, 1), "channel1": (0,), "channel2": (1,)}
 
 
 @dataclass(frozen=True)
@@ -143,8 +145,7 @@ def _per_sample(W: np.ndarray, x: np.ndarray) -> np.ndarray:
 def _gain_rows(pairs: tuple[tuple[str, bool], ...]) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """For one-number sensor families (family, G free): which rows of C0 each gain scales (K, 2), which
     have G free (K,), and both twice (a point and its forward difference), read-only."""
-    rows = np.array([[1.0, 1.0] if f == "uniform" else [1.0, 0.0] if f == "channel1" else [0.0, 1.0]
-                     for f, _ in pairs])
+    rows = np.array([[1.0 if i in GAIN_ROWS[f] else 0.0 for i in range(2)] for f, _ in pairs])
     free = np.array([g for _, g in pairs])
     out = (rows, free, np.vstack([rows, rows]), np.concatenate([free, free]))
     for a in out:

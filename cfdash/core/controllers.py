@@ -25,7 +25,7 @@ from dataclasses import dataclass, replace
 import numpy as np
 
 from .adaptation import AdaptConfig, AdaptPrior, AdaptState, adapt_step, carry_sensitivity
-from .bank import HYPOTHESIS_BLOCKS, HypothesisBank, HypothesisConfig
+from .bank import GAIN_ROWS, HYPOTHESIS_BLOCKS, HypothesisBank, HypothesisConfig
 from .bmpc import BMPC, MPCConfig, QPResult
 from .models.base import Belief, LatentModel, Predictive, fast_init, gauss_logpdf, kalman_gain, predict, update
 from .records import Timing
@@ -175,6 +175,7 @@ class Controller:
             have = model.param_blocks()
             hyps = tuple(h for h in spec.hypotheses.hypotheses if all(b in have for b in HYPOTHESIS_BLOCKS[h]))
             self.bank = HypothesisBank(replace(spec.hypotheses, hypotheses=hyps))
+        self._basis: tuple | None = None   # `_sensor_basis`: (anchor, family, blocks, basis) last built
         self.y_prev: np.ndarray | None = None
         self.hypothesis = "none" if self.bank else None
         self.belief: Belief | None = None
@@ -263,12 +264,15 @@ class Controller:
                 or bank.anchor is None):
             return None
         fam = bank.sensor_family.get("B+C")
-        if fam not in ("uniform", "channel1", "channel2"):
+        if fam not in GAIN_ROWS:
             return None
+        # the same basis until the bank restarts (a new anchor) or the family or the blocks change
+        c = self._basis
+        if c is not None and c[0] is bank.anchor and c[1] == fam and c[2] == active:
+            return c[3]
         rows = self.model.output_rows()
-        pick = range(len(rows)) if fam == "uniform" else [int(fam[-1]) - 1]
         v = np.zeros(len(prior.theta0))
-        for i in pick:
+        for i in GAIN_ROWS[fam]:
             v[rows[i]] = bank.anchor[rows[i]]
         ia = prior.indices(active)
         in_c = np.zeros(len(v), bool)
@@ -276,7 +280,9 @@ class Controller:
         eye = np.eye(len(ia))
         cols = [eye[:, k] for k, j in enumerate(ia) if not in_c[j]]
         cols.append(v[ia])
-        return np.array(cols).T
+        basis = np.array(cols).T
+        self._basis = (bank.anchor, fam, active, basis)
+        return basis
 
     def _recover(self, b: Belief, ref: np.ndarray) -> tuple[QPResult, np.ndarray]:
         """The way out of an input lock-up (state outside the box, |u| at its bound for `lockup_steps`

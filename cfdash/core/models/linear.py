@@ -70,6 +70,7 @@ class LinearModel(LatentModel):
         if last is not None and last[0] == tb and last[1] is self.A and last[2] is self.B and last[3] is self.C:
             return
         if last is None and tb == self.get_params().tobytes():
+            self._set = (tb, self.A, self.B, self.C)   # (so later calls compare bytes, not a new concatenation)
             return
         self.A = theta[0:4].reshape(2, 2).copy()
         self.B = theta[4:6].reshape(2, 1).copy()
