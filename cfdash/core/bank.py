@@ -90,6 +90,7 @@ class HypothesisConfig:
     hypotheses: tuple[str, ...] = ("none", "gain", "B", "A", "C", "B+C")
     stability_slack: float = 0.005  # `block_target`: spectral radius the gradient may add over fit and event
     c_prior: float = 8.0          # nats the sensor hypothesis starts behind (module doc)
+    sensor_onset: float = 8.0     # nats the window or the onset alone must add to a sensor lead (`decide`)
     margin: float = 2.0           # nats a hypothesis must gain over the current winner (Bayes factor e^2) ...
     separation: float = 2.0       # ... and over every rival hypothesis (else: ambiguous, keep the winner)
     window: int = 200             # the bank stays open this many steps after the last surprise event
@@ -109,9 +110,9 @@ class HypothesisConfig:
         if unknown or "none" not in self.hypotheses:
             raise ValueError(f"hypotheses must include 'none' and come from {list(HYPOTHESIS_BLOCKS)}, "
                              f"got {list(self.hypotheses)}")
-        if self.margin < 0 or self.separation < 0 or self.c_prior < 0:
-            raise ValueError(f"margin, separation and c_prior must be >= 0, got {self.margin}, "
-                             f"{self.separation}, {self.c_prior}")
+        if self.margin < 0 or self.separation < 0 or self.c_prior < 0 or self.sensor_onset < 0:
+            raise ValueError(f"margin, separation, c_prior and sensor_onset must be >= 0, got {self.margin}, "
+                             f"{self.separation}, {self.c_prior}, {self.sensor_onset}")
         bad = [f for f in self.sensor_families if f not in SENSOR_FAMILIES]
         if bad or not self.sensor_families:
             raise ValueError(f"sensor_families must be a non-empty subset of {list(SENSOR_FAMILIES)}, "
@@ -266,6 +267,8 @@ class HypothesisBank:
         self.opened_at: list[int] = []
         self.anchor: np.ndarray | None = None
         self._scores: dict[str, float] = {}
+        # the same fit's scores without the onset term (`_fit_parts`): what the window after the event says
+        self._scores0: dict[str, float] = {}
         self._buf: deque[np.ndarray] = deque()   # the window's samples w = (y0, u, y1)
         self._M = np.zeros((5, 5))               # sum of w w^T over the window
         self._slides = 0                         # samples dropped since M was last rebuilt from _buf
@@ -433,7 +436,7 @@ class HypothesisBank:
             if self.winner == "none":
                 # until the first decision after an event (the urgent one): at once
                 self._scores = self.fit(self.window())
-                self.winner = self.decide(self._scores, self.winner, n)
+                self.winner = self.decide(self._scores, self.winner, n, self._scores0)
                 return self.winner
             self._job = (self._fit_parts(self.window()), n)
         if self._job is not None:
@@ -444,13 +447,18 @@ class HypothesisBank:
                 self._job = None
                 if done.value:
                     self._scores = done.value
-                    self.winner = self.decide(self._scores, self.winner, n_fit)
+                    self.winner = self.decide(self._scores, self.winner, n_fit, self._scores0)
         return self.winner
 
-    def decide(self, sc: dict[str, float], current: str, n: int) -> str:
+    def decide(self, sc: dict[str, float], current: str, n: int,
+               sc0: dict[str, float] | None = None) -> str:
         """Switch to the best-scoring hypothesis when it beats the current winner by `margin` and every
         other rival by `separation` (x4 before `min_steps` samples; rivals that adapt a superset of its
-        blocks do not count); else keep the current one."""
+        blocks do not count); else keep the current one. With `sc0` (the same fit without the onset
+        term), a switch to a sensor hypothesis is a candidate only where the onset carries it
+        (`_sensor_carried`)."""
+        if sc0 is not None and not self._sensor_carried(sc, sc0):
+            sc = {k: v for k, v in sc.items() if k == current or "C" not in HYPOTHESIS_BLOCKS[k]}
         best = max(sc, key=lambda k: sc[k])
         cur = current if current in sc else "none"
         need = 1.0 if n >= self.cfg.min_steps else 4.0
@@ -473,6 +481,25 @@ class HypothesisBank:
         if rivals and sc[best] <= max(rivals) + need * self.cfg.separation:
             return current
         return best
+
+    def _sensor_carried(self, sc: dict[str, float], sc0: dict[str, float]) -> bool:
+        """Is the best sensor hypothesis' lead over the best hypothesis that keeps the sensor carried by one
+        piece of evidence alone: the window after the event (`sc0`, its lead there) or the onset (what the
+        onset term adds to the lead), each `sensor_onset` nats on top of c_prior? After the change a sensor
+        change and an A or B change can be the same output-space model (module doc); there the window's
+        scores differ by parsimony and by how each family's free numbers absorb the plant's nonlinearity,
+        and the onset of a change at a zero crossing is weak: small leads of both kinds add up to a
+        decision that is wrong (a dynamics change that keeps the eigenvalues taken for one channel's
+        gain). A wrong sensor rescales the state estimate, a wrong A or B keeps it."""
+        sens = [k for k in sc if "C" in HYPOTHESIS_BLOCKS[k]]
+        rest = [k for k in sc if "C" not in HYPOTHESIS_BLOCKS[k]]
+        if not sens or not rest or not sc0:
+            return True
+        s = max(sens, key=lambda k: sc[k])
+        r = max(rest, key=lambda k: sc[k])
+        window = sc0[s] - sc0[r]
+        onset = (sc[s] - sc[r]) - window
+        return max(window, onset) >= self.cfg.sensor_onset
 
     def fit(self, y0: np.ndarray | WindowStats, u: np.ndarray | None = None,
             y1: np.ndarray | None = None) -> dict[str, float]:
@@ -514,7 +541,7 @@ class HypothesisBank:
         names = list(W)
         Ws = np.array([W[k] for k in names])                     # (H, 2, 3)
         R = self._rss(Ws, Sxx, Sx1, S11)
-        ll = _loglik_rss2(R, n)
+        ll = ll0 = _loglik_rss2(R, n)
         onset = len(self._pre) > 0 and self._q is not None and st.n == len(self._buf)
         if onset:   # the change point, marginalised: a uniform prior over its L + 2 places
             X = self._onset_samples()
@@ -522,6 +549,7 @@ class HypothesisBank:
             ll = ll + _logsumexp(ell) - np.log(ell.shape[1])
         log_n = np.log(n)
         out = {k: v - HYPOTHESIS_DOF[k] * 0.5 * log_n for k, v in zip(names, ll.tolist())}
+        out0 = {k: v - HYPOTHESIS_DOF[k] * 0.5 * log_n for k, v in zip(names, ll0.tolist())}
         theta = self._theta
         if "C" in hyps or "B+C" in hyps:
             # the sensor hypotheses are mixtures of sub-families (uniform prior over them): for C a general
@@ -531,6 +559,7 @@ class HypothesisBank:
             ctx = (X if onset else None, W["none"], Sxx, Sx1, S11, n)
             gains = tuple(f for f in self.cfg.sensor_families if f != "full")
             fam_sc: dict[tuple[str, bool], float] = {}
+            fam_sc0: dict[tuple[str, bool], float] = {}     # the same without the onset term
             # the one-number families' window fits (Gauss-Newton) in this first part, their scores (jump
             # steps, onset) in the last two: the parts cost about the same (the numbers do not move)
             batches = []
@@ -541,10 +570,12 @@ class HypothesisBank:
                     batches.append((gb, self._gain_fit(gb, Sxx, Sx1)))
             if "full" in self.cfg.sensor_families and "C" in hyps:
                 yield
-                fam_sc[("full", False)] = self._sensor_score("full", False, *ctx)
+                fam_sc[("full", False)], fam_sc0[("full", False)] = self._sensor_score("full", False, *ctx)
             for gb, th in batches:
                 yield
-                fam_sc.update(zip(gb.pairs, self._gain_scores(gb, th, *ctx).tolist()))
+                g1, g0 = self._gain_scores(gb, th, *ctx)
+                fam_sc.update(zip(gb.pairs, g1.tolist()))
+                fam_sc0.update(zip(gb.pairs, g0.tolist()))
             if self._theta is not theta:    # the bank restarted meanwhile: these fits are stale
                 return {}
             for hyp, free_g in (("C", False), ("B+C", True)):
@@ -556,6 +587,9 @@ class HypothesisBank:
                 if hyp == "C":
                     self._family_scores = dict(zip(fams, sc.tolist()))
                 out[hyp] = float(_logsumexp(sc[None])[0] - np.log(len(sc))) - self.cfg.c_prior
+                sc0 = np.array([fam_sc0[(f, free_g)] for f in fams])
+                out0[hyp] = float(_logsumexp(sc0[None])[0] - np.log(len(sc0))) - self.cfg.c_prior
+        self._scores0 = out0
         return out
 
     def _gain_batch(self, pairs: list[tuple[str, bool]], Sxx: np.ndarray, Sx1: np.ndarray) -> _GainBatch:
@@ -601,7 +635,8 @@ class HypothesisBank:
         return th
 
     def _gain_scores(self, gb: _GainBatch, th: np.ndarray, X: np.ndarray | None, W0: np.ndarray,
-                     Sxx: np.ndarray, Sx1: np.ndarray, S11: np.ndarray, n: int) -> np.ndarray:
+                     Sxx: np.ndarray, Sx1: np.ndarray, S11: np.ndarray,
+                     n: int) -> tuple[np.ndarray, np.ndarray]:
         """`_sensor_score` of a batch of one-number sub-families from their window fits th (`_gain_fit`),
         all at once: the same jump steps and onset as there, batched."""
         K = len(th)
@@ -611,7 +646,8 @@ class HypothesisBank:
         pen = (1.0 + 2.0 * free) * 0.5 * np.log(n)
         if X is None:
             Cs, W, _ = self._gain_jac(gb, th)
-            return _loglik_rss2(self._rss(W, Sxx, Sx1, S11), n) - pen
+            sc = _loglik_rss2(self._rss(W, Sxx, Sx1, S11), n) - pen
+            return sc, sc
         # the jump steps: one Gauss-Newton step per change point j on the window plus the jump at j
         Cs, W, Ms = self._gain_jac(gb, th)
         JtJ = np.einsum("kab,kab->k", Ms, Ms @ Sxx)
@@ -630,12 +666,14 @@ class HypothesisBank:
         Wc, Wt = gb.wof(Cs, np.repeat(free, m)), self._wt(Cs)
         R = self._rss(Wc, Sxx, Sx1, S11)
         ell = self._ell(X, W0, Wc, Wt, R / n, diag=m)                           # (K m,): ell[h, h % m]
-        lc = (_loglik_rss2(R, n) + ell).reshape(K, m)
-        return _logsumexp(lc) - np.log(m) - pen
+        lw = _loglik_rss2(R, n)
+        lc = (lw + ell).reshape(K, m)
+        return _logsumexp(lc) - np.log(m) - pen, lw.reshape(K, m)[:, 0] - pen   # column 0: the window's fit
 
     def _sensor_score(self, fam: str, free_g: bool, X: np.ndarray | None, W0: np.ndarray, Sxx: np.ndarray,
-                      Sx1: np.ndarray, S11: np.ndarray, n: int) -> float:
-        """BIC score of one sensor sub-family (G = C B0, or G free), the onset marginalised if X is given."""
+                      Sx1: np.ndarray, S11: np.ndarray, n: int) -> tuple[float, float]:
+        """BIC score of one sensor sub-family (G = C B0, or G free), the onset marginalised if X is given;
+        and the same without the onset term."""
         f = self._wcg(Sx1, Sxx) if free_g else self._wc
         th = self._gauss_newton(fam, Sxx, Sx1, f, ("B+C:" if free_g else "") + fam)
         d = len(th) + (2 if free_g else 0)
@@ -646,12 +684,15 @@ class HypothesisBank:
             Cs = self._sensor(fam, ths)
             Wc, Wt = f(Cs), self._wt(Cs)
             R = self._rss(Wc, Sxx, Sx1, S11)
-            lc = _loglik_rss2(R, n) + self._ell(X, W0, Wc, Wt, R / n, diag=len(ths))   # ell[k, k]
+            lw = _loglik_rss2(R, n)
+            lc = lw + self._ell(X, W0, Wc, Wt, R / n, diag=len(ths))   # ell[k, k]
             sc = float(_logsumexp(lc[None])[0] - np.log(len(ths)))
+            sc0 = float(lw[0])                                          # row 0: the window's fit
         else:
             Wc = f(self._sensor(fam, th[None]))
-            sc = float(_loglik_rss2(self._rss(Wc, Sxx, Sx1, S11), n)[0])
-        return sc - d * 0.5 * np.log(n)
+            sc = sc0 = float(_loglik_rss2(self._rss(Wc, Sxx, Sx1, S11), n)[0])
+        pen = d * 0.5 * np.log(n)
+        return sc - pen, sc0 - pen
 
     def _wcg(self, Sx1: np.ndarray, Sxx: np.ndarray) -> Callable[[np.ndarray], np.ndarray]:
         """[F | G] for C (k, 2, 2) with F = C A0 C^-1 and G its least-squares fit given F (profiled):

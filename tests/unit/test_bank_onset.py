@@ -141,11 +141,12 @@ def test_the_batched_gain_families_score_as_one_at_a_time(seed: int) -> None:
     pairs = [(f, g) for g in (False, True) for f in ("uniform", "channel1", "channel2")]
     theta = {k: v.copy() for k, v in bank._theta.items()}
     gb = bank._gain_batch(pairs, Sxx, Sx1)
-    batched = bank._gain_scores(gb, bank._gain_fit(gb, Sxx, Sx1), X, W0, Sxx, Sx1, S11, n)
-    for (f, g), got in zip(pairs, batched):
+    batched, batched0 = bank._gain_scores(gb, bank._gain_fit(gb, Sxx, Sx1), X, W0, Sxx, Sx1, S11, n)
+    for (f, g), got, got0 in zip(pairs, batched, batched0):
         bank._theta = {k: v.copy() for k, v in theta.items()}
-        want = bank._sensor_score(f, g, X, W0, Sxx, Sx1, S11, n)
+        want, want0 = bank._sensor_score(f, g, X, W0, Sxx, Sx1, S11, n)
         assert abs(got - want) < 1e-6, (f, g, got, want)
+        assert abs(got0 - want0) < 1e-6, (f, g, got0, want0)   # the window alone, without the onset
 
 
 def test_a_refit_is_spread_over_steps_and_lands_the_whole_fit() -> None:

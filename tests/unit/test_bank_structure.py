@@ -50,8 +50,10 @@ CASES = {
 
 @pytest.mark.parametrize("truth", list(CASES))
 def test_bank_recovers_the_true_block_set(truth: str) -> None:
-    # every family, and no risk prior on C (c_prior: see test_sensor_hypothesis_needs_overwhelming_odds)
-    cfg = HypothesisConfig(hypotheses=("none", "gain", "B", "A", "C", "A+B"), c_prior=0.0)
+    # every family, and no risk prior on C (c_prior: see test_sensor_hypothesis_needs_overwhelming_odds);
+    # the data start after the change, so there is no onset to carry a sensor decision (sensor_onset:
+    # see test_a_sensor_decision_needs_one_decisive_piece_of_evidence)
+    cfg = HypothesisConfig(hypotheses=("none", "gain", "B", "A", "C", "A+B"), c_prior=0.0, sensor_onset=0.0)
     winner, post = _decide(*_data(*CASES[truth]), cfg)
     assert winner == truth, (truth, post)
     assert abs(sum(post.values()) - 1.0) < 1e-9 and max(post, key=post.get) == truth
@@ -98,3 +100,44 @@ def test_hypothesis_blocks_cover_every_hypothesis() -> None:
     assert set(HypothesisConfig().hypotheses) <= set(HYPOTHESIS_BLOCKS)
     with pytest.raises(ValueError, match="hypotheses"):
         HypothesisConfig(hypotheses=("A", "C"))
+
+
+def test_a_sensor_decision_needs_one_decisive_piece_of_evidence() -> None:
+    """After the change an eigenvalue-keeping A change is a one-channel sensor change in output space: the
+    window's scores may favour C by a few nats (fewer free numbers), the onset at a zero crossing by a few
+    more. C is decided only where the window alone or the onset alone puts it `sensor_onset` nats ahead of
+    the best hypothesis that keeps the sensor; else the best of those is the candidate."""
+    bank = HypothesisBank(HypothesisConfig())
+    with_onset = {"none": -30.0, "gain": -20.0, "B": -20.0, "A": 0.0, "C": 5.0, "B+C": -5.0}
+    window = {"none": -30.0, "gain": -20.0, "B": -20.0, "A": 0.0, "C": 3.0, "B+C": -5.0}   # 3 + onset 2
+    assert bank.decide(with_onset, "none", 100) == "C"                 # no window scores: no test
+    assert bank.decide(with_onset, "none", 100, window) == "A"         # neither carries C
+    by_onset = dict(window, C=-4.0)                                    # the onset adds 9 nats
+    assert bank.decide(with_onset, "none", 100, by_onset) == "C"
+    by_window = dict(with_onset, C=13.0, A=4.0)                        # the window alone: 9 nats
+    assert bank.decide(dict(with_onset, C=13.0, A=4.0), "none", 100, by_window) == "C"
+    assert bank.decide(with_onset, "C", 100, window) == "C"            # a sensor decision already made stays
+    assert HypothesisBank(HypothesisConfig(sensor_onset=0.0)).decide(with_onset, "none", 100, window) == "C"
+
+
+def test_the_onset_scores_come_with_the_window_scores() -> None:
+    """A fit on a window that starts at the event: its scores without the onset term are stored beside
+    them, equal to the fit of the same bank with its pre-event samples dropped (no onset term)."""
+    import copy
+    ys, us = _data(A0, B0, np.array([[0.6, 0.0], [0.0, 1.0]]), n=120)
+    ys[:41] = _data(A0, B0, C0, n=120)[0][:41]
+    bank = HypothesisBank(HypothesisConfig())
+    for t in range(1, 100):
+        if t == 42:
+            bank.start(_model(), ys[t - 1], t)
+        bank.observe(ys[t], us[t - 1], t, 42)
+    bank._job = None                                                  # a refit in progress: not needed here
+    blind = copy.deepcopy(bank)
+    blind._pre = blind._pre[:0]
+    s1, s0 = bank.fit(bank.window()), dict(bank._scores0)
+    s_blind = blind.fit(blind.window())
+    assert set(s0) == set(s1) == set(s_blind)
+    assert s1["C"] - s0["C"] > 20.0                                  # the onset of a sensor change: C's term
+    for k in s0:
+        assert abs(s0[k] - s_blind[k]) < 1e-9, (k, s0[k], s_blind[k])
+    assert blind._scores0 == s_blind                                  # no onset: the two are one
