@@ -326,8 +326,10 @@ class HypothesisBank:
         40 steps, u saturated, x2 past its bound), while the batch fit of the same samples is within 0.01
         of the change. The guard leaves every other case to the gradient: pulling towards the batch fit
         always (tried) lags a gradual drift, whose window mixes the old dynamics with the new (gradual:
-        cf x1 RMSE 0.036 -> 0.072, seeds 0, 1, 4, 8)."""
-        if not self.open or self.winner != "A" or len(self._buf) < self.cfg.min_steps:
+        cf x1 RMSE 0.036 -> 0.072, seeds 0, 1, 4, 8). It holds from the first decision on (early_steps
+        samples: a decision before min_steps needs 4 x the margin): seed 7 of the same case decided A at
+        20 samples and its gradient reached spectral radius 1.019 five steps later, before min_steps."""
+        if not self.open or self.winner != "A" or len(self._buf) < self.cfg.early_steps:
             return None
         slack = self.cfg.stability_slack
         r_now = _spectral_radius(self._A0 + dA_now)

@@ -83,3 +83,18 @@ def test_the_hold_starts_after_min_steps_without_surprise() -> None:
     assert bank._hold
     bank.observe(y, 0.0, 42 + bank.cfg.min_steps, 0, surprised=True)
     assert not bank._hold
+
+
+def test_the_guard_holds_from_the_first_early_decision() -> None:
+    # a decision taken before min_steps (at 4 x the margin, from early_steps samples on) is guarded too:
+    # the gradient's first steps after it are where it overshoots (tuning/dynamics-similarity-450, seed 7:
+    # decided at 20 samples, spectral radius 1.019 five steps later, u saturated, x2 past its bound)
+    bank = _bank_after_change(n=25)
+    assert bank.cfg.early_steps <= len(bank._buf) < bank.cfg.min_steps
+    assert bank.winner == "A", bank.scores()
+    unstable = np.array([[0.05, -0.03], [-0.06, 0.05]])
+    dA = bank.block_target(unstable)
+    assert dA is not None
+    assert np.abs(A0 + dA - A_NEW).max() < 0.05, A0 + dA
+    bank._buf = type(bank._buf)(list(bank._buf)[: bank.cfg.early_steps - 1])
+    assert bank.block_target(unstable) is None                  # fewer samples than any decision needs
