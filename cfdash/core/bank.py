@@ -42,6 +42,11 @@ How the remaining ambiguities are resolved, by what a wrong choice costs (measur
 - C starts `c_prior` = 8 nats behind (posterior odds of e^8 needed): a wrong C rescales the state
   estimate, a wrong A or B where the sensor changed behaves like the nominal model. The onset of an
   abrupt sensor change pays it easily; 0 and 3 nats raised false sensor alarms on the tuning part.
+- A switch to a sensor hypothesis (C, B+C) needs one decisive piece of evidence (`decide`,
+  `sensor_onset` = 8 nats): the window after the event alone, or the onset alone, must put it that far
+  ahead of the best hypothesis that keeps the sensor. After a change that is a sensor change in output
+  space (an eigenvalue-keeping A change is one channel's gain), small leads of both kinds added up to a
+  wrong C (docs/reorganisation.md has the numbers).
 - Between nested families that fit equally, the smaller wins by its smaller penalty (parsimony).
 
 Scores: each hypothesis is fitted by least squares (C by Gauss-Newton) and scored by its Gaussian
