@@ -101,6 +101,7 @@ class HypothesisConfig:
     window: int = 200             # the bank stays open this many steps after the last surprise event
     min_steps: int = 30           # samples before a decision at the plain margin ...
     early_steps: int = 10         # ... before that, from this many on, at 4 x the margin
+    early_rivals: float = 2.0     # ... and early_rivals x the separation (`decide`)
     restart_surprise: float = 25.0  # a normalised surprise this large restarts an open bank
     max_samples: int = 300        # the fit uses at most the latest this many samples
     every: int = 5                # refit every this many steps
@@ -124,6 +125,8 @@ class HypothesisConfig:
                              f"got {list(self.sensor_families)}")
         if self.onset_steps < 0:
             raise ValueError(f"onset_steps must be >= 0, got {self.onset_steps}")
+        if self.early_rivals < 1.0:
+            raise ValueError(f"early_rivals must be >= 1, got {self.early_rivals}")
         if not 1 <= self.early_steps <= self.min_steps <= self.max_samples:
             raise ValueError(f"need 1 <= early_steps <= min_steps <= max_samples, got {self.early_steps}, "
                              f"{self.min_steps}, {self.max_samples}")
@@ -460,9 +463,9 @@ class HypothesisBank:
     def decide(self, sc: dict[str, float], current: str, n: int,
                sc0: dict[str, float] | None = None) -> str:
         """Switch to the best-scoring hypothesis when it beats the current winner by `margin` and every
-        other rival by `separation` (x4 before `min_steps` samples; rivals that adapt a superset of its
-        blocks do not count); else keep the current one. With `sc0` (the same fit without the onset
-        term), a switch to a sensor hypothesis is a candidate only where the onset carries it
+        other rival by `separation` (before `min_steps` samples: 4 x the margin, `early_rivals` x the
+        separation; rivals that adapt a superset of its blocks do not count); else keep the current one.
+        With `sc0` (the same fit without the onset term), a switch to a sensor hypothesis is a candidate only where the onset carries it
         (`_sensor_carried`)."""
         if sc0 is not None and not self._sensor_carried(sc, sc0):
             sc = {k: v for k, v in sc.items() if k == current or "C" not in HYPOTHESIS_BLOCKS[k]}
@@ -485,7 +488,14 @@ class HypothesisBank:
         mine = set(HYPOTHESIS_BLOCKS[best])
         rivals = [v for k, v in sc.items()
                   if k not in (best, cur, "none") and not mine < set(HYPOTHESIS_BLOCKS[k])]
-        if rivals and sc[best] <= max(rivals) + need * self.cfg.separation:
+        # before min_steps the winner needs 4 margins over the current one (few samples: a change is
+        # easily seen where there is none) but fewer separations over its rivals: both are already far
+        # ahead of the current model, and the question is only which one. At 4 separations a rival 7.5
+        # nats behind after 15-25 samples (tuning/actuator-routing-flip-x2: A behind B, both 27-52 nats
+        # ahead of none) held the decision to the 30th sample, 20 steps in which the wrong-signed plan
+        # drove x2 past its bound
+        sep = min(need, self.cfg.early_rivals) * self.cfg.separation
+        if rivals and sc[best] <= max(rivals) + sep:
             return current
         return best
 

@@ -94,6 +94,12 @@ def test_margin_must_be_exceeded() -> None:
     assert bank.decide({"none": 0.0, "A": 5.0, "C": 4.0, "B": -5.0}, "none", n) == "none"
     # before min_steps the margin is four times as large
     assert bank.decide({"none": 0.0, "A": 5.0, "C": -9.0, "B": -9.0}, "none", 15) == "none"
+    # and the separation twice as large (early_rivals): far ahead of the current one, 4.5 ahead of a rival
+    assert bank.decide({"none": 0.0, "B": 30.0, "A": 25.5, "C": -9.0}, "none", 15) == "B"
+    assert bank.decide({"none": 0.0, "B": 30.0, "A": 26.5, "C": -9.0}, "none", 15) == "none"
+    assert bank.decide({"none": 0.0, "B": 30.0, "A": 26.5, "C": -9.0}, "none", n) == "B"
+    four = HypothesisBank(HypothesisConfig(margin=2.0, separation=2.0, early_rivals=4.0))
+    assert four.decide({"none": 0.0, "B": 30.0, "A": 25.5, "C": -9.0}, "none", 15) == "none"
 
 
 def test_hypothesis_blocks_cover_every_hypothesis() -> None:
