@@ -66,15 +66,25 @@ def _plain_update(model, pred, y):
 
 def test_memoised_linear_filter_is_the_plain_filter():
     model = pretrained_linear(get_scenario("abrupt"))
+    plain = model.clone()
+    plain.memo_covariances = False             # the same filter without its memo
     b = Belief(np.zeros(2), 0.01 * np.eye(2))
     for t in range(120):                       # through the covariance's fixed point (memo hits)
         u, y = float(RNG.uniform(-1, 1)), RNG.standard_normal(2) * 0.1
         pred = predict(model, b, u, t)
-        for got, want in zip((pred.z_mean, pred.z_cov, pred.o_mean, pred.o_cov), _plain_predict(model, b, u, t)):
-            assert np.array_equal(got, want)
+        want = predict(plain, b, u, t)
+        for got, w, m in zip((pred.z_mean, pred.z_cov, pred.o_mean, pred.o_cov),
+                             (want.z_mean, want.z_cov, want.o_mean, want.o_cov), _plain_predict(model, b, u, t)):
+            assert np.array_equal(got, w)
+            # the 2 x 2 closed form (Python floats) against numpy's BLAS products: rounding only
+            np.testing.assert_allclose(got, m, rtol=1e-13, atol=1e-16)
+        assert pred.z_cov[0, 1] == pred.z_cov[1, 0] and pred.o_cov[0, 1] == pred.o_cov[1, 0]
         b2 = update(model, pred, y)
+        b3 = update(plain, want, y)
         m, P = _plain_update(model, pred, y)
-        assert np.array_equal(b2.mean, m) and np.array_equal(b2.cov, P)
+        assert np.array_equal(b2.mean, b3.mean) and np.array_equal(b2.cov, b3.cov)
+        np.testing.assert_allclose(b2.mean, m, rtol=1e-13, atol=1e-16)
+        np.testing.assert_allclose(b2.cov, P, rtol=1e-13, atol=1e-16)
         b = b2
     assert not b.cov.flags.writeable          # memoised results are shared: read-only
 

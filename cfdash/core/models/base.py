@@ -270,6 +270,32 @@ def _frozen(*arrs: np.ndarray) -> tuple:
     return arrs
 
 
+def _pred_covs(A: np.ndarray, P: np.ndarray, Q: np.ndarray, C: np.ndarray,
+               R: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(P', S) of the time update: P' = sym(A P A^T + Q), S = sym(C P' C^T + R). For 2 x 2 matrices in Python
+    floats with the symmetric entries computed once (P symmetric, as every belief covariance here is):
+    about a third of numpy's time on these sizes; the last bits differ from BLAS's (fused multiply-adds)."""
+    if A.shape == (2, 2) and C.shape == (2, 2):
+        (a, b), (c, d) = A.tolist()
+        (p, q), (_, s) = P.tolist()
+        (q00, q01), (q10, q11) = Q.tolist()
+        r0, r1, r2, r3 = a * p + b * q, a * q + b * s, c * p + d * q, c * q + d * s
+        p00 = r0 * a + r1 * b + q00
+        p01 = r0 * c + r1 * d + 0.5 * (q01 + q10)
+        p11 = r2 * c + r3 * d + q11
+        (a, b), (c, d) = C.tolist()
+        (q00, q01), (q10, q11) = R.tolist()
+        r0, r1, r2, r3 = a * p00 + b * p01, a * p01 + b * p11, c * p00 + d * p01, c * p01 + d * p11
+        s00 = r0 * a + r1 * b + q00
+        s01 = r0 * c + r1 * d + 0.5 * (q01 + q10)
+        s11 = r2 * c + r3 * d + q11
+        return np.array([[p00, p01], [p01, p11]]), np.array([[s00, s01], [s01, s11]])
+    Pp = _dot(_dot(A, P), A.T) + Q
+    Pp = 0.5 * (Pp + Pp.T)
+    S = _dot(_dot(C, Pp), C.T) + R
+    return Pp, 0.5 * (S + S.T)
+
+
 def predict(model: LatentModel, b: Belief, u: float, t: int) -> Predictive:
     """EKF time update and observation predictive: z' = f(z,u), P' = A P A^T + Q, S = C P' C^T + R."""
     A, B, c = model.transition(b.mean, u, t)
@@ -283,23 +309,50 @@ def predict(model: LatentModel, b: Belief, u: float, t: int) -> Predictive:
         memo = _memo(model)
         hit = memo.get(key)
         if hit is None:
-            P = _dot(_dot(A, b.cov), A.T) + Q
-            P = 0.5 * (P + P.T)
-            S = _dot(_dot(C, P), C.T) + R
-            hit = memo[key] = _frozen(P, 0.5 * (S + S.T))
+            hit = memo[key] = _frozen(*_pred_covs(A, b.cov, Q, C, R))
         return Predictive(zm, hit[0], _dot(C, zm) + d, hit[1], C)
-    P = _dot(_dot(A, b.cov), A.T) + model.process_cov(b.mean, u)
-    P = 0.5 * (P + P.T)
+    Q = model.process_cov(b.mean, u)
     C, d = model.observation(zm, t + 1)
-    om = _dot(C, zm) + d
-    S = _dot(_dot(C, P), C.T) + model.obs_cov()
-    return Predictive(zm, P, om, 0.5 * (S + S.T), C)
+    P, S = _pred_covs(A, b.cov, Q, C, model.obs_cov())
+    return Predictive(zm, P, _dot(C, zm) + d, S, C)
 
 
 def kalman_gain(pred: Predictive) -> tuple[np.ndarray, np.ndarray]:
     """(K, I - K C) of the EKF update with this predictive (what `update` computes)."""
-    K = _dot(inv_sym(pred.o_cov), _dot(pred.C, pred.z_cov)).T
-    return K, _eye(len(pred.z_cov)) - _dot(K, pred.C)
+    C, P, S = pred.C, pred.z_cov, pred.o_cov
+    if C.shape == (2, 2) and P.shape == (2, 2):
+        (s0, s1), (_, s3) = S.tolist()
+        det = s0 * s3 - s1 * s1
+        if det != 0.0:
+            (c0, c1), (c2, c3) = C.tolist()
+            (p0, p1), (_, p3) = P.tolist()
+            i0, i1, i3 = s3 / det, -s1 / det, s0 / det
+            # K = P C^T S^-1 (P, S symmetric)
+            w0, w1, w2, w3 = p0 * c0 + p1 * c1, p0 * c2 + p1 * c3, p1 * c0 + p3 * c1, p1 * c2 + p3 * c3
+            k0, k1, k2, k3 = w0 * i0 + w1 * i1, w0 * i1 + w1 * i3, w2 * i0 + w3 * i1, w2 * i1 + w3 * i3
+            return (np.array([[k0, k1], [k2, k3]]),
+                    np.array([[1.0 - (k0 * c0 + k1 * c2), -(k0 * c1 + k1 * c3)],
+                              [-(k2 * c0 + k3 * c2), 1.0 - (k2 * c1 + k3 * c3)]]))
+    K = _dot(inv_sym(S), _dot(C, P)).T
+    return K, _eye(len(P)) - _dot(K, C)
+
+
+def _joseph(K: np.ndarray, IKC: np.ndarray, P: np.ndarray, R: np.ndarray) -> np.ndarray:
+    """sym((I - K C) P (I - K C)^T + K R K^T); 2 x 2 in floats (symmetric entries once)."""
+    if P.shape == (2, 2) and K.shape == (2, 2):
+        (l0, l1), (l2, l3) = IKC.tolist()
+        (p0, p1), (_, p3) = P.tolist()
+        (k0, k1), (k2, k3) = K.tolist()
+        (r0, r1), (r2, r3) = R.tolist()
+        r1 = 0.5 * (r1 + r2)
+        a0, a1, a2, a3 = l0 * p0 + l1 * p1, l0 * p1 + l1 * p3, l2 * p0 + l3 * p1, l2 * p1 + l3 * p3
+        b0, b1, b2, b3 = k0 * r0 + k1 * r1, k0 * r1 + k1 * r3, k2 * r0 + k3 * r1, k2 * r1 + k3 * r3
+        n00 = (a0 * l0 + a1 * l1) + (b0 * k0 + b1 * k1)
+        n01 = (a0 * l2 + a1 * l3) + (b0 * k2 + b1 * k3)
+        n11 = (a2 * l2 + a3 * l3) + (b2 * k2 + b3 * k3)
+        return np.array([[n00, n01], [n01, n11]])
+    Pn = _dot(_dot(IKC, P), IKC.T) + _dot(_dot(K, R), K.T)
+    return 0.5 * (Pn + Pn.T)
 
 
 def update(model: LatentModel, pred: Predictive, y: np.ndarray,
@@ -313,10 +366,8 @@ def update(model: LatentModel, pred: Predictive, y: np.ndarray,
         hit = memo.get(key)
         if hit is None:
             K, IKC = gain if gain is not None else kalman_gain(pred)
-            Pn = _dot(_dot(IKC, P), IKC.T) + _dot(_dot(K, R), K.T)
-            hit = memo[key] = _frozen(K, 0.5 * (Pn + Pn.T))
+            hit = memo[key] = _frozen(K, _joseph(K, IKC, P, R))
         return Belief(pred.z_mean + _dot(hit[0], y - pred.o_mean), hit[1])
     K, IKC = gain if gain is not None else kalman_gain(pred)
     m = pred.z_mean + _dot(K, y - pred.o_mean)
-    Pn = _dot(_dot(IKC, P), IKC.T) + _dot(_dot(K, model.obs_cov()), K.T)
-    return Belief(m, 0.5 * (Pn + Pn.T))
+    return Belief(m, _joseph(K, IKC, P, model.obs_cov()))
