@@ -98,6 +98,47 @@ def _eye_bytes(n: int) -> bytes:
     return np.eye(n).tobytes()
 
 
+def _vars2(cov0: np.ndarray, As: Sequence, Qs: Sequence, Ds: Sequence, rx: Sequence) -> np.ndarray:
+    """diag(D_k Sigma_k D_k^T) + rx_k (N, 2) along the recursion Sigma_{k+1} = A_k Sigma_k A_k^T + Q_k for
+    2 x 2 matrices, in Python floats with the symmetric entries computed once: As, Ds sequences of 4-tuples
+    (row-major; a D of None is the identity), Qs of (q00, q01, q11), rx of pairs. The same formulas as
+    `_propagate_into` and `_decoded_variances`, rounded without BLAS's fused multiply-adds (last bits)."""
+    (p, q), (q_, s) = cov0.tolist()
+    q = 0.5 * (q + q_)
+    out = []
+    for (a, b, c, d), (q0, q1, q2), D, (x0, x1) in zip(As, Qs, Ds, rx):
+        r0, r1, r2, r3 = a * p + b * q, a * q + b * s, c * p + d * q, c * q + d * s
+        p, q, s = r0 * a + r1 * b + q0, r0 * c + r1 * d + q1, r2 * c + r3 * d + q2
+        if D is None:
+            out.append((p + x0, s + x1))
+        else:
+            e0, e1, e2, e3 = D
+            out.append((e0 * (e0 * p + e1 * q) + e1 * (e0 * q + e1 * s) + x0,
+                        e2 * (e2 * p + e3 * q) + e3 * (e2 * q + e3 * s) + x1))
+    return np.array(out)
+
+
+def _flat2(M: np.ndarray) -> tuple[float, float, float, float]:
+    (a, b), (c, d) = M.tolist()
+    return a, b, c, d
+
+
+def _sym2(Q: np.ndarray) -> tuple[float, float, float]:
+    (a, b), (c, d) = Q.tolist()
+    return a, 0.5 * (b + c), d
+
+
+def _ti_variances(D: np.ndarray, cov0: np.ndarray, A: np.ndarray, Q: np.ndarray, Rx: np.ndarray,
+                  N: int) -> np.ndarray:
+    """The time-invariant, constant-decoder plan's variances: closed-form 2 x 2 (`_vars2`) when every matrix
+    is 2 x 2, else the stacked numpy recursion."""
+    if A.shape == (2, 2) and D.shape == (2, 2) and cov0.shape == (2, 2):
+        Df = None if D.tobytes() == _eye_bytes(2) else _flat2(D)
+        rx = np.diag(Rx).tolist()
+        return _vars2(cov0, (_flat2(A),) * N, (_sym2(Q),) * N, (Df,) * N, (rx,) * N)
+    return _decoded_variances(D, _propagate_into(cov0, (A,) * N, (Q,) * N), Rx)
+
+
 def plan_variances(model: LatentModel, cov0: np.ndarray, trans: list, decs: list, zs: np.ndarray,
                    us: np.ndarray) -> np.ndarray:
     """Physical marginal variances (N, nx) along the plan: diag(D_k Sigma_k D_k^T + Rx_k), with
@@ -118,26 +159,34 @@ def plan_variances(model: LatentModel, cov0: np.ndarray, trans: list, decs: list
                 memo = model.__dict__.setdefault("_pv_memo", {})
                 pv = memo.get(key)
                 if pv is None:
-                    pv = _decoded_variances(D, _propagate_into(cov0, (A,) * N, (Q,) * N), Rx)
+                    pv = _ti_variances(D, cov0, A, Q, Rx, N)
                     pv.setflags(write=False)
                     if len(memo) > 16:
                         memo.clear()
                     memo[key] = pv
                 return pv
-            return _decoded_variances(D, _propagate_into(cov0, (A,) * N, (Q,) * N), Rx)
+            return _ti_variances(D, cov0, A, Q, Rx, N)
         P = _propagate_into(cov0, (A,) * N, (Q,) * N)
     else:
         at = getattr(trans, "at", None)
         qvar = getattr(trans, "qvar", None)
+        As = getattr(trans, "A", None)
         if qvar is not None and at is not None and at[0] is zs and at[1] is us and len(qvar) == N:
             # the model evaluated Q at these very points with the transitions (`Along`): diag(qvar[k])
+            Ds = getattr(decs, "D", None)
+            rxvar = getattr(decs, "rxvar", None)
+            if (As is not None and Ds is not None and rxvar is not None and not model.constant_decoder
+                    and len(As) == N and len(Ds) == N and As.shape[1:] == (2, 2) and Ds.shape[1:] == (2, 2)
+                    and cov0.shape == (2, 2)):
+                # the stacked plan with a diagonal Q: the closed-form 2 x 2 recursion and decoding
+                return _vars2(cov0, As.reshape(N, 4).tolist(), [(q0, 0.0, q1) for q0, q1 in qvar.tolist()],
+                              Ds.reshape(N, 4).tolist(), rxvar.tolist())
             nz = qvar.shape[1]
             Qd = np.zeros((N, nz, nz))
             Qd.reshape(N, nz * nz)[:, ::nz + 1] = qvar
             Qs: Sequence[np.ndarray] | np.ndarray = Qd
         else:
             Qs = [model.process_cov(zs[k], float(us[k])) for k in range(N)]
-        As = getattr(trans, "A", None)
         if As is not None and len(As) == N and len(Qs) == N:
             P = _propagate_into(cov0, As, Qs)
         else:

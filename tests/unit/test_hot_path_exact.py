@@ -15,7 +15,7 @@ from cfdash.core.models.linear import pretrained_linear
 from cfdash.core.plant import ShiftSchedule
 from cfdash.core.registry import make_loop
 from cfdash.core.scenario import Shift
-from cfdash.core.tightening import plan_variances, propagate_cov
+from cfdash.core.tightening import _ti_variances, plan_variances, propagate_cov
 
 RNG = np.random.default_rng(7)
 
@@ -99,8 +99,28 @@ def test_plan_variances_memo_and_stacked_propagation_match_the_list_form():
         cov0 = _spd()
         P = np.array(propagate_cov(cov0, [model.A] * N, [model.Q] * N))
         want = np.einsum("ij,kjl,il->ki", np.eye(2), P, np.eye(2)) + np.diag(np.zeros((2, 2)))
-        assert np.array_equal(plan_variances(model, cov0, trans, decs, zs, us), want)
-        assert np.array_equal(plan_variances(model, cov0, trans, decs, zs, us), want)   # from the memo
+        first = plan_variances(model, cov0, trans, decs, zs, us)
+        # the closed-form 2 x 2 recursion (Python floats) against numpy's BLAS products: rounding only
+        np.testing.assert_allclose(first, want, rtol=1e-13, atol=0)
+        assert np.array_equal(plan_variances(model, cov0, trans, decs, zs, us), first)   # from the memo
+    # a decoder other than the identity, and a time-varying stacked plan with a diagonal Q
+    D, Rx = np.array([[1.0, 0.2], [-0.1, 0.8]]), np.diag([0.01, 0.02])
+    got = _ti_variances(D, cov0, model.A, model.Q, Rx, N)
+    want = np.einsum("ij,kjl,il->ki", D, P, D) + np.diag(Rx)
+    np.testing.assert_allclose(got, want, rtol=1e-13, atol=0)
+    As = np.array([model.A + 0.01 * k * np.eye(2) for k in range(N)])
+    qv = 0.001 * (1.0 + RNG.random((N, 2)))
+    Ds = np.array([D + 0.05 * k for k in range(N)])
+    rxv = 0.001 * RNG.random((N, 2))
+    tv = Along(list(zip(As, As, As)), A=As, qvar=qv, at=(zs, us))
+    dv = Along(list(zip(Ds, Ds, Ds)), D=Ds, rxvar=rxv)
+    P = np.array(propagate_cov(cov0, list(As), [np.diag(q) for q in qv]))
+    want = np.einsum("kij,kjl,kil->ki", Ds, P, Ds) + rxv
+
+    class _TV:   # the deep family's declarations, with the linear family's numbers
+        time_invariant = constant_decoder = memo_covariances = False
+
+    np.testing.assert_allclose(plan_variances(_TV(), cov0, tv, dv, zs, us), want, rtol=1e-13, atol=0)  # type: ignore[arg-type]
 
 
 def _bmpc_problem():

@@ -81,7 +81,8 @@ def test_stacked_plan_variances_equal_the_list_form(deep):
         P = np.array(propagate_cov(cov0, [t[0] for t in tr], [np.diag(q) for q in tr.qvar]))
         want = np.einsum("kij,kjl,kil->ki", np.array([d[0] for d in de]), P,
                          np.array([d[0] for d in de])) + np.array([np.diag(d[2]) for d in de])
-        assert got.tobytes() == want.tobytes()
+        # the 2 x 2 closed form (Python floats) against the list form's BLAS products: rounding only
+        np.testing.assert_allclose(got, want, rtol=1e-12, atol=1e-14 * np.abs(want).max())
 
 
 def test_bmpc_cost_mirror_follows_the_slots():
