@@ -169,13 +169,16 @@ def adapt_step(cfg: AdaptConfig, prior: AdaptPrior, state: AdaptState, model: La
                u: float, y: np.ndarray, t: int, t_event: int, s_norm: float,
                active: tuple[str, ...] | None = None, anchor: np.ndarray | None = None,
                goal: np.ndarray | None = None, revert: bool = False,
-               basis: np.ndarray | None = None) -> AdaptResult:
+               basis: np.ndarray | None = None,
+               innovation: tuple[np.ndarray, np.ndarray] | None = None) -> AdaptResult:
     """One adaptation step at time t (belief over z_t, input u_t, observation y = o[t+1]).
     `goal` (p,), where given: the active blocks move toward it (the structural bank's batch fit)
     instead of along the Gauss-Newton direction, within the same step size and rate limit.
     `revert`: the do-no-harm return. All of theta goes back to theta_0 along a straight line at the
     rate limit (alpha = 1: it arrives exactly, in ceil(||theta - theta_0|| / epsilon) steps, or at once
-    without the rate limit; the step-size schedule would make the approach geometric, with no end)."""
+    without the rate limit; the step-size schedule would make the approach geometric, with no end).
+    `innovation`: (S, e) of the filter's predictive of y under the current theta from this belief and u, when
+    the caller has it (the controller's prior): then the model's `pred_innovation` is not recomputed."""
     theta = model.get_params()
     p = len(theta)
     sens = None
@@ -183,7 +186,7 @@ def adapt_step(cfg: AdaptConfig, prior: AdaptPrior, state: AdaptState, model: La
         # Recursive prediction error: the belief mu_t itself depends on theta; carry
         # psi_t = dmu_t/dtheta through the filter (Kalman gain held fixed, as in RPEM).
         # (Only the predictive covariance and the innovation of pred_loglik_grad are needed here.)
-        o_cov, innov = model.pred_innovation(belief, u, y, t)
+        o_cov, innov = innovation if innovation is not None else model.pred_innovation(belief, u, y, t)
         Sinv = inv_sym(o_cov)
         zp, dzp, dCz, A, C = model.sensitivities(belief, u)
         psi = state.psi if state.psi is not None else np.zeros((len(zp), p))

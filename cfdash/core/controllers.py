@@ -314,7 +314,8 @@ class Controller:
         t0 = time.perf_counter()
         m = self.model
         pred = self._prior(t)
-        s = self.monitor.observe(y - pred.o_mean, pred.o_cov)
+        innov = y - pred.o_mean
+        s = self.monitor.observe(innov, pred.o_cov)
         # normalised innovation squared e^T S^-1 e / p, smoothed: 1 when the model's predictive is right
         self.nis += self.monitor.smoothing * (1.0 + 2.0 * s.centred / len(y) - self.nis)
         if self.ref is not None:
@@ -326,7 +327,7 @@ class Controller:
             active, anchor, goal = self._structure(t, y, s)
             res = adapt_step(self.adapt_cfg, self.prior, self.adapt_state, m, self.belief, self.u_prev, y,
                              t - 1, self.t_event, s.norm, active, anchor, goal, revert=self.reverting,
-                             basis=self._sensor_basis(active))
+                             basis=self._sensor_basis(active), innovation=(pred.o_cov, innov))
             m.set_params(res.theta)
             pred = predict(m, self.belief, self.u_prev, t - 1)   # the predictive under theta[t+1]
             gain = kalman_gain(pred) if res.sens is not None else None   # shared with the update below
