@@ -299,21 +299,33 @@ def _pred_covs(A: np.ndarray, P: np.ndarray, Q: np.ndarray, C: np.ndarray,
 def predict(model: LatentModel, b: Belief, u: float, t: int) -> Predictive:
     """EKF time update and observation predictive: z' = f(z,u), P' = A P A^T + Q, S = C P' C^T + R."""
     A, B, c = model.transition(b.mean, u, t)
-    zm = _dot(A, b.mean) + B[:, 0] * u + c
+    two = A.shape == (2, 2) and B.shape == (2, 1)
+    if two:   # z' = A z + B u + c in Python floats (the covariances below likewise)
+        (a0, a1), (a2, a3) = A.tolist()
+        m0, m1 = b.mean.tolist()
+        (b0,), (b1,) = B.tolist()
+        c0, c1 = c.tolist()
+        z0, z1 = a0 * m0 + a1 * m1 + b0 * u + c0, a2 * m0 + a3 * m1 + b1 * u + c1
+        zm = np.array([z0, z1])
+    else:
+        zm = _dot(A, b.mean) + B[:, 0] * u + c
+    Q = model.process_cov(b.mean, u)
+    C, d = model.observation(zm, t + 1)
+    R = model.obs_cov()
     if model.memo_covariances and _steady(model, "_memo_A", A):
         # the same arithmetic as below, on the same numbers, done once per distinct (A, Q, C, R, P)
-        Q = model.process_cov(b.mean, u)
-        C, d = model.observation(zm, t + 1)
-        R = model.obs_cov()
         key = (b"p", A.tobytes(), Q.tobytes(), C.tobytes(), R.tobytes(), b.cov.tobytes())
         memo = _memo(model)
         hit = memo.get(key)
         if hit is None:
             hit = memo[key] = _frozen(*_pred_covs(A, b.cov, Q, C, R))
-        return Predictive(zm, hit[0], _dot(C, zm) + d, hit[1], C)
-    Q = model.process_cov(b.mean, u)
-    C, d = model.observation(zm, t + 1)
-    P, S = _pred_covs(A, b.cov, Q, C, model.obs_cov())
+        P, S = hit
+    else:
+        P, S = _pred_covs(A, b.cov, Q, C, R)
+    if two and C.shape == (2, 2):
+        (c0, c1), (c2, c3) = C.tolist()
+        d0, d1 = d.tolist()
+        return Predictive(zm, P, np.array([c0 * z0 + c1 * z1 + d0, c2 * z0 + c3 * z1 + d1]), S, C)
     return Predictive(zm, P, _dot(C, zm) + d, S, C)
 
 
