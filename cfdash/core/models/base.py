@@ -312,8 +312,11 @@ def predict(model: LatentModel, b: Belief, u: float, t: int) -> Predictive:
     Q = model.process_cov(b.mean, u)
     C, d = model.observation(zm, t + 1)
     R = model.obs_cov()
-    if model.memo_covariances and _steady(model, "_memo_A", A):
-        # the same arithmetic as below, on the same numbers, done once per distinct (A, Q, C, R, P)
+    if model.memo_covariances and not b.cov.flags.writeable and _steady(model, "_memo_A", A):
+        # the same arithmetic as below, on the same numbers, done once per distinct (A, Q, C, R, P). Only for
+        # a covariance the memo produced (read-only: `update`'s memo, entered while C is steady): a filter at
+        # its fixed point hands those back every step, while the filter of a model adapted at the last step
+        # hands a new one, for which the key would cost without a hit (skipping is always safe)
         key = (b"p", A.tobytes(), Q.tobytes(), C.tobytes(), R.tobytes(), b.cov.tobytes())
         memo = _memo(model)
         hit = memo.get(key)
