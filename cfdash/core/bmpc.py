@@ -16,12 +16,15 @@ is fixed at setup: every A_k, B_k, D_k block is stored dense, and each step only
 
 from __future__ import annotations
 
+import math
 import time
 from dataclasses import dataclass
 
 import numpy as np
 import osqp
 import scipy.sparse as sp
+
+from .models.base import fast_init
 
 INF = 1e30
 try:   # the ufunc np.clip calls, without its Python-level argument handling (numpy >= 2 layout)
@@ -62,6 +65,7 @@ class MPCConfig:
             raise ValueError("R must be > 0 and Q >= 0")
 
 
+@fast_init
 @dataclass
 class QPResult:
     u: float
@@ -215,6 +219,7 @@ class BMPC:
         self._lbuf = np.empty(nrow)
         self._ubuf = np.empty(nrow)
         self._dec_key: tuple[bytes, bytes] | None = None   # the constant decoder the cached QD/H belong to
+        self._ab_key: tuple[bytes, bytes] | None = None    # the time-invariant (A, B) the A entries hold
         self._QD: np.ndarray | None = None
         self._qd_diag: np.ndarray | None = None
         self._H_first = True
@@ -252,8 +257,11 @@ class BMPC:
         Ax = self._Ax
         if time_invariant:
             A, B, c = trans[0]   # time-invariant model over the horizon (linear family)
-            Ax[pos["B"]] = -B[:, 0]
-            Ax[pos["A"]] = -A
+            ab = (A.tobytes(), B.tobytes())
+            if ab != self._ab_key:   # (the entries hold these numbers already otherwise)
+                Ax[pos["B"]] = -B[:, 0]
+                Ax[pos["A"]] = -A
+                self._ab_key = ab
             self._beq_l[:] = c
             self._beq_l[0] = np.dot(A, z0) + c
         else:
@@ -266,6 +274,7 @@ class BMPC:
                 cs = [tr[2] for tr in trans]
             Ax[pos["B"]] = -Bs
             Ax[pos["A"]] = -As[1:]
+            self._ab_key = None
             self._beq_l[:] = cs
             self._beq_l[0] = np.dot(As[0], z0) + trans[0][2]
         self._beq_u[:] = self._beq_l
@@ -310,7 +319,7 @@ class BMPC:
         if qd is not None:
             # == the einsum below: the other product of each sum is 0 * w (exactly 0 for finite w)
             qz = qd * w
-            if np.isfinite(qz).all():
+            if math.isfinite(qz.sum()):   # every entry finite (a non-finite one makes the sum inf or nan)
                 np.multiply(2.0, qz, out=self._q_z)
             else:
                 self._q_z[:] = 2.0 * np.einsum("kiz,ki->kz", QD, w)
@@ -343,7 +352,7 @@ class BMPC:
         sv = info.status_val
         iters = info.iter
         ok = sv in _OK
-        if ok and x is not None and np.isfinite(x).all():
+        if ok and x is not None and (math.isfinite(x.sum()) or bool(np.isfinite(x).all())):
             z_plan = x[:N * nz].reshape(N, nz)
             u_plan = _clip(x[self.iu:self.iu + N], -self.u_max, self.u_max)
             self.prev_z, self.prev_u = z_plan, u_plan
