@@ -125,6 +125,14 @@ class LatentModel(ABC):
     def transition(self, z: np.ndarray, u: float, t: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(A, B, c) with f(z', u') ~= A z' + B u' + c near (z, u); f(z, u) exact at the point."""
 
+    def transition_mean(self, z: np.ndarray, u: float, t: int) -> tuple[np.ndarray, np.ndarray, np.ndarray,
+                                                                     np.ndarray | None]:
+        """(A, B, c, f(z, u)): `transition` and the mean at the point where the model has it exactly (the deep
+        family's head output, which its other calls at that point read too); None: the filter forms
+        A z + B u + c itself."""
+        A, B, c = self.transition(z, u, t)
+        return A, B, c, None
+
     @abstractmethod
     def process_cov(self, z: np.ndarray, u: float) -> np.ndarray:
         """Latent process-noise covariance Q (nz, nz)."""
@@ -298,9 +306,12 @@ def _pred_covs(A: np.ndarray, P: np.ndarray, Q: np.ndarray, C: np.ndarray,
 
 def predict(model: LatentModel, b: Belief, u: float, t: int) -> Predictive:
     """EKF time update and observation predictive: z' = f(z,u), P' = A P A^T + Q, S = C P' C^T + R."""
-    A, B, c = model.transition(b.mean, u, t)
+    A, B, c, zm = model.transition_mean(b.mean, u, t)
     two = A.shape == (2, 2) and B.shape == (2, 1)
-    if two:   # z' = A z + B u + c in Python floats (the covariances below likewise)
+    if zm is not None:
+        if two:
+            z0, z1 = zm.tolist()
+    elif two:   # z' = A z + B u + c in Python floats (the covariances below likewise)
         (a0, a1), (a2, a3) = A.tolist()
         m0, m1 = b.mean.tolist()
         (b0,), (b1,) = B.tolist()

@@ -237,13 +237,18 @@ class DeepModel(LatentModel):
 
     # ---------------------------------------------------------------- LatentModel: local models
     def transition(self, z, u, t):
+        return self.transition_mean(z, u, t)[:3]
+
+    def transition_mean(self, z, u, t):
+        """The transition with the head's mean f(z, u) itself (not A z + B u + c, which rounds differently):
+        the observation head then meets, at the predicted mean, the very point `sensitivities` reads."""
         a = self._za(z, u)
         r = self.f.point(a)
         A = r.Jm[:, :self.nz]
         B = r.Jm[:, self.nz:]
         c = r.mean - np.dot(A, z) - B[:, 0] * u
         self._qcache[a.tobytes()] = r.var
-        return A, B, c
+        return A, B, c, r.mean
 
     def process_cov(self, z, u):
         a = self._za(z, u)
