@@ -178,7 +178,10 @@ class _Head:
         out = (a2 * m2) @ self.W3.T             # out = relu(a2) @ W3.T + b3
         out += self.b3
         # Jm_k = K + W3m diag(m2_k) W2 diag(m1_k) W1, batched over the n points
-        T = (self.W3[:dm][None] * m2[:, None, :]) @ self.W2
+        T0 = self.W3[:dm][None] * m2[:, None, :]
+        # one (n dm, H) @ (H, H) product instead of n stacked (dm, H) ones: the same numbers (OpenBLAS's
+        # rows do not depend on their neighbours here: 2160 of 2160 random masks, n = 1..400), 4 -> 1.6 us
+        T = (T0.reshape(-1, self.H) @ self.W2).reshape(T0.shape)
         T *= m1[:, None, :]
         J = T @ self.W1
         J += self.K[None]                       # == K[None] + J (the same sums, one order: commutative)
