@@ -19,6 +19,7 @@ model; the adaptation step is a pure function of both (`adaptation.adapt_step`).
 
 from __future__ import annotations
 
+import math
 import time
 from dataclasses import dataclass, replace
 
@@ -27,11 +28,13 @@ import numpy as np
 from .adaptation import AdaptConfig, AdaptPrior, AdaptState, adapt_step, carry_sensitivity
 from .bank import GAIN_ROWS, HYPOTHESIS_BLOCKS, HypothesisBank, HypothesisConfig
 from .bmpc import BMPC, MPCConfig, QPResult
-from .models.base import Belief, LatentModel, Predictive, fast_init, gauss_logpdf, kalman_gain, predict, update
+from .models.base import LOG2PI, Belief, LatentModel, Predictive, fast_init, gauss_logpdf, kalman_gain, predict, update
 from .records import Timing
 from .scenario import Scenario
 from .surprise import SurpriseMonitor, SurpriseStats
 from .tightening import TighteningConfig, plan_variances, tightening
+
+_dot = np.dot
 
 
 @dataclass(frozen=True)
@@ -126,20 +129,60 @@ class _Shadow:
     def __init__(self, model: LatentModel):
         self.model = model.clone()
         self.belief: Belief | None = None
+        self._fixed: tuple | None = None   # the filter's covariance fixed point (`_steady_step`)
 
     def step(self, y: np.ndarray, u_prev: float, t: int) -> float:
         """log p(y[t] | y[..t-1]) under the reference, then its filter update."""
         m = self.model
-        if self.belief is None:
+        b = self.belief
+        if b is None:
             b0 = m.initial_belief()
             C, d = m.observation(b0.mean, t)
             S = C @ b0.cov @ C.T + m.obs_cov()
             pred = Predictive(b0.mean, b0.cov, C @ b0.mean + d, 0.5 * (S + S.T), C)
         else:
-            pred = predict(m, self.belief, u_prev, t - 1)
+            fx = self._fixed
+            if fx is not None and b.cov is fx[-1]:
+                return self._steady_step(fx, b, y, u_prev)
+            pred = predict(m, b, u_prev, t - 1)
         logp = gauss_logpdf(y - pred.o_mean, pred.o_cov)[0]
         self.belief = update(m, pred, y)
+        if b is not None and self.belief.cov is b.cov and m.memo_covariances:
+            self._fixed = self._fixed_point(b, u_prev, t, pred)
         return logp
+
+    def _fixed_point(self, b: Belief, u: float, t: int, pred: Predictive) -> tuple | None:
+        """At the filter's fixed point (the memo handed back the covariance it was given: a fixed 2 x 2 linear
+        model), what `_steady_step` needs to repeat predict, gauss_logpdf and update on the mean alone."""
+        m = self.model
+        A, B, c, zm = m.transition_mean(b.mean, u, t - 1)
+        C, d = m.observation(pred.z_mean, t)
+        S = pred.o_cov
+        if (zm is not None or A.shape != (2, 2) or B.shape != (2, 1) or C.shape != (2, 2)
+                or S.shape != (2, 2) or C is not pred.C):
+            return None
+        (sa, sb), (_, sd) = S.tolist()
+        det = sa * sd - sb * sb
+        key = (b"u", C.tobytes(), pred.z_cov.tobytes(), S.tobytes(), m.obs_cov().tobytes())
+        hit = m.__dict__.get("_cov_memo", {}).get(key)
+        if hit is None:
+            return None
+        return (tuple(A.ravel().tolist()), tuple(B.ravel().tolist()), tuple(c.tolist()), tuple(C.ravel().tolist()),
+                tuple(d.tolist()), (sa, sb, sd, det, math.log(det)), hit[0], b.cov)
+
+    def _steady_step(self, fx: tuple, b: Belief, y: np.ndarray, u: float) -> float:
+        """`step` at the fixed point: the same float arithmetic as `predict`, `gauss_logpdf` and `update` (so
+        the same numbers) on the mean, with the covariances, the gain and the new covariance unchanged."""
+        (a0, a1, a2, a3), (b0, b1), (c0, c1), (k0, k1, k2, k3), (d0, d1), (sa, sb, sd, det, logdet), K, cov = fx
+        m0, m1 = b.mean.tolist()
+        z0, z1 = a0 * m0 + a1 * m1 + b0 * u + c0, a2 * m0 + a3 * m1 + b1 * u + c1
+        e = y - np.array([k0 * z0 + k1 * z1 + d0, k2 * z0 + k3 * z1 + d1])
+        e0, e1 = e.tolist()
+        g0 = (sd * e0 - sb * e1) / det
+        g1 = (sa * e1 - sb * e0) / det
+        maha = e0 * g0 + e1 * g1
+        self.belief = Belief(np.array([z0, z1]) + _dot(K, e), cov)
+        return -0.5 * (maha + logdet + 2 * LOG2PI)
 
 
 class Controller:

@@ -175,3 +175,19 @@ def test_loop_reference_blocks_equal_the_scenario_reference():
         assert r_now == float(sc.reference(t))
         assert np.array_equal(ref[:, 0], sc.reference(np.arange(t + 1, t + loop.N + 1))) and not ref[:, 1].any()
 
+
+
+def test_shadow_filter_fixed_point_path_is_its_plain_step():
+    from cfdash.core.controllers import _Shadow
+
+    model = pretrained_linear(get_scenario("abrupt"))
+    fast, plain = _Shadow(model), _Shadow(model)
+    plain._fixed_point = lambda *a: None       # type: ignore[method-assign]   # never takes the short path
+    steady = 0
+    for t in range(200):
+        u, y = float(RNG.uniform(-1, 1)), RNG.standard_normal(2) * 0.1
+        steady += fast._fixed is not None and fast.belief is not None and fast.belief.cov is fast._fixed[-1]
+        assert fast.step(y, u, t) == plain.step(y, u, t)
+        assert fast.belief is not None and plain.belief is not None
+        assert np.array_equal(fast.belief.mean, plain.belief.mean) and np.array_equal(fast.belief.cov, plain.belief.cov)
+    assert steady > 100                        # the fixed point was reached and used
