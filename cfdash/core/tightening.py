@@ -133,9 +133,21 @@ def _ti_variances(D: np.ndarray, cov0: np.ndarray, A: np.ndarray, Q: np.ndarray,
     """The time-invariant, constant-decoder plan's variances: closed-form 2 x 2 (`_vars2`) when every matrix
     is 2 x 2, else the stacked numpy recursion."""
     if A.shape == (2, 2) and D.shape == (2, 2) and cov0.shape == (2, 2):
-        Df = None if D.tobytes() == _eye_bytes(2) else _flat2(D)
         rx = np.diag(Rx).tolist()
-        return _vars2(cov0, (_flat2(A),) * N, (_sym2(Q),) * N, (Df,) * N, (rx,) * N)
+        if D.tobytes() == _eye_bytes(2):
+            # `_vars2` with every A_k, Q_k the same and D = I, the constants out of the loop (the same numbers)
+            a, b, c, d = _flat2(A)
+            q0, q1, q2 = _sym2(Q)
+            x0, x1 = rx
+            (p, q), (q_, s) = cov0.tolist()
+            q = 0.5 * (q + q_)
+            out = []
+            for _ in range(N):
+                r0, r1, r2, r3 = a * p + b * q, a * q + b * s, c * p + d * q, c * q + d * s
+                p, q, s = r0 * a + r1 * b + q0, r0 * c + r1 * d + q1, r2 * c + r3 * d + q2
+                out.append((p + x0, s + x1))
+            return np.array(out)
+        return _vars2(cov0, (_flat2(A),) * N, (_sym2(Q),) * N, (_flat2(D),) * N, (rx,) * N)
     return _decoded_variances(D, _propagate_into(cov0, (A,) * N, (Q,) * N), Rx)
 
 
@@ -210,9 +222,13 @@ def tightening(cfg: TighteningConfig | None, x_max: np.ndarray, phys_vars: np.nd
         return np.zeros((N, nx))
     beta = np.zeros((N, nx))
     if cfg.use_covariance:
-        beta += cfg.quantile_for(nx, N) * np.sqrt(np.maximum(phys_vars, 0.0))
+        v = np.sqrt(np.maximum(phys_vars, 0.0))
+        v *= _quantile(cfg.delta / (2 * nx * N) if cfg.joint else cfg.delta)   # == quantile_for(nx, N) * v
+        beta += v
+    xm = x_max.tolist()
     if cfg.surprise_gain > 0:
-        beta += cfg.surprise_gain * min(max(s_bar, 0.0), cfg.surprise_cap) * x_max[None, :]
+        g = cfg.surprise_gain * min(max(s_bar, 0.0), cfg.surprise_cap)
+        beta += np.array([g * x for x in xm])   # == g * x_max[None, :] (the same products, broadcast)
     if cfg.fixed_margin > 0:
-        beta += cfg.fixed_margin * x_max[None, :]
-    return np.minimum(beta, cfg.cap * x_max[None, :])
+        beta += np.array([cfg.fixed_margin * x for x in xm])
+    return np.minimum(beta, np.array([cfg.cap * x for x in xm]), out=beta)
