@@ -220,6 +220,7 @@ class BMPC:
         self._ubuf = np.empty(nrow)
         self._dec_key: tuple[bytes, bytes] | None = None   # the constant decoder the cached QD/H belong to
         self._ab_key: tuple[bytes, bytes] | None = None    # the time-invariant (A, B) the A entries hold
+        self._ax_sent = self._Ax.tobytes()                  # the constraint matrix OSQP has (from setup)
         self._QD: np.ndarray | None = None
         self._qd_diag: np.ndarray | None = None
         self._H_first = True
@@ -326,19 +327,27 @@ class BMPC:
         else:
             self._q_z[:] = 2.0 * np.einsum("kiz,ki->kz", QD, w)
         sv_ = self._solver
+        # A is sent only when it changed (or P did): OSQP unscales and rescales its data on a matrix update,
+        # so an unchanged A resent moves later solutions by rounding (through the solver's termination
+        # checks by up to 2e-4 in u on abrupt-tight, measured when A was sent every step); not sending it
+        # saves the update (~20 us: the rescaling and the KKT refactorisation) on every step whose model
+        # did not move (a fixed model's every step, 35-55 % of a cf run's)
+        axb = Ax.tobytes()
+        mat = D_changed or axb != self._ax_sent
+        self._ax_sent = axb
         if sv_ is None:   # a wrapper without the solver object: the public API (same data)
             if D_changed:
                 self.prob.update(Px=self._Px, Ax=Ax, q=self.q, l=self.l, u=self.u)
-            else:
+            elif mat:
                 self.prob.update(Ax=Ax, q=self.q, l=self.l, u=self.u)
+            else:
+                self.prob.update(q=self.q, l=self.l, u=self.u)
         else:
             inf = self._osqp_inf
             sv_.update_data_vec(q=self.q, l=np.maximum(self.l, -inf, out=self._lbuf),
                                 u=np.minimum(self.u, inf, out=self._ubuf))
-            # A is sent every step, changed or not: OSQP unscales and rescales its data on a matrix
-            # update, so skipping an unchanged one moves later solutions by rounding, and through
-            # the solver's termination checks by up to 2e-4 in u (measured on abrupt-tight)
-            sv_.update_data_mat(P_x=self._Px if D_changed else None, P_i=None, A_x=Ax, A_i=None)
+            if mat:
+                sv_.update_data_mat(P_x=self._Px if D_changed else None, P_i=None, A_x=Ax, A_i=None)
         t1 = time.perf_counter()
         if sv_ is None:
             res = self.prob.solve(raise_error=False)
