@@ -44,7 +44,7 @@ def _solve(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     system goes through np.linalg.solve itself (its LinAlgError)."""
     if _solve1 is not None:
         x = _solve1(a, b, signature="dd->d")
-        if np.isfinite(x).all():
+        if math.isfinite(x.sum()):   # every entry finite (else np.linalg.solve decides, as before)
             return x
     return np.linalg.solve(a, b)
 
@@ -103,12 +103,19 @@ class AdaptPrior:
         return self._sub(active)[0]
 
     def _sub(self, active: tuple[str, ...]) -> tuple:
-        """(indices, np.ix_ of them, diag(lam) on them, lam and theta0 on them), cached per tuple."""
+        """(indices, their sub-block selector, diag(lam) on them, lam and theta0 on them, their selector in a
+        vector), cached per tuple. Contiguous indices (every block tuple of the families here) select by
+        slices (views of the same numbers), others by np.ix_ and the index array."""
         got = self._idx.get(active)
         if got is None:
             p = len(self.theta0)
             idx = np.array(sorted(i for name in active for i in range(p)[self.blocks[name]]), dtype=int)
-            got = (idx, np.ix_(idx, idx), np.diag(self.lam[idx]), self.lam[idx], self.theta0[idx])
+            if len(idx) and idx[-1] - idx[0] + 1 == len(idx):
+                sel: slice | np.ndarray = slice(int(idx[0]), int(idx[-1]) + 1)
+                ix: tuple = (sel, sel)
+            else:
+                sel, ix = idx, np.ix_(idx, idx)
+            got = (idx, ix, np.diag(self.lam[idx]), self.lam[idx], self.theta0[idx], sel)
             self._idx[active] = got
         return got
 
@@ -209,17 +216,17 @@ def adapt_step(cfg: AdaptConfig, prior: AdaptPrior, state: AdaptState, model: La
         delta = np.linalg.solve(F + np.diag(lam) + 1e-9 * np.eye(p), g)
     else:
         # only the active blocks move (Gauss-Newton on their sub-block); the others hold or go to anchor
-        ia, ix, lam_diag, lam_a, theta0_a = prior._sub(tuple(active))
+        ia, ix, lam_diag, lam_a, theta0_a, sel = prior._sub(tuple(active))
         delta = np.zeros(p) if anchor is None else anchor - theta
         if len(ia) and goal is not None:
-            delta[ia] = goal[ia] - theta[ia]
+            delta[sel] = goal[sel] - theta[sel]
         elif len(ia):
             Fa = F[ix] + lam_diag
-            ga = score[ia] - lam_a * (theta[ia] - theta0_a)  # type: ignore[index]
+            ga = score[sel] - lam_a * (theta[sel] - theta0_a)  # type: ignore[index]
             if basis is None:
-                delta[ia] = _solve(Fa, ga)
+                delta[sel] = _solve(Fa, ga)
             else:   # Gauss-Newton within the span of basis' columns (len(ia), k)
-                delta[ia] = basis @ np.linalg.solve(basis.T @ Fa @ basis, basis.T @ ga)
+                delta[sel] = basis @ np.linalg.solve(basis.T @ Fa @ basis, basis.T @ ga)
     eta, alpha = step_size(cfg, t, t_event, s_norm)
     if revert:
         delta, alpha = prior.theta0 - theta, 1.0
