@@ -286,11 +286,10 @@ class DeepModel(LatentModel):
         A = Jm[:, :, :nz]
         B = Jm[:, :, nz:]
         c = mean - np.einsum("kij,kj->ki", A, a[:, :nz]) - B[:, :, 0] * a[:, nz:]
+        # (Q at these points travels as qvar; process_cov's cache is the filter's: its points are transition's,
+        # which stores them, and no process_cov call read a plan point's entry, 0 of 2697 on abrupt seed 0)
         if len(self._qcache) > 256:
             self._qcache.clear()
-        # Q at these points for process_cov; keys = each row's bytes (a is C-contiguous: slices of one buffer)
-        buf, w = a.tobytes(), 8 * (nz + 1)
-        self._qcache.update(zip([buf[i:i + w] for i in range(0, len(buf), w)], var))
         return Along(zip(A, B, c), A=A, B=B, c=c, qvar=var, at=(zs, us))   # items: views A[k], B[k], c[k]
 
     def decoders_along(self, zs):
