@@ -393,7 +393,17 @@ class Controller:
             z_nom = np.empty((self.N, m.nz))
             z = b.mean
             As = getattr(trans, "A", None)   # the stacked form of an `Along` (the same numbers)
-            if As is not None:
+            if As is not None and As.shape[1:] == (2, 2):
+                # z_{k+1} = A_k z_k + B_k u_k + c_k in Python floats (2 x 2: the filter's arithmetic)
+                bu = (trans.B[:, :, 0] * us[:, None]).tolist()  # type: ignore[attr-defined]
+                z0, z1 = z.tolist()
+                zl = []
+                for (a0, a1), (a2, a3), (u0, u1), (c0, c1) in zip(As[:, 0].tolist(), As[:, 1].tolist(), bu,
+                                                                    trans.c.tolist()):  # type: ignore[attr-defined]
+                    z0, z1 = a0 * z0 + a1 * z1 + u0 + c0, a2 * z0 + a3 * z1 + u1 + c1
+                    zl.append((z0, z1))
+                z_nom = np.array(zl)
+            elif As is not None:
                 Bu, cs = trans.B[:, :, 0] * us[:, None], trans.c  # type: ignore[attr-defined]
                 for k in range(self.N):
                     z = np.dot(As[k], z) + Bu[k] + cs[k]
