@@ -11,6 +11,8 @@ the same noise sequence for every controller.
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 from .scenario import Scenario, Shift
@@ -136,7 +138,16 @@ class Plant:
         sch, t, x = self.schedule, self.t, self.x
         A = sch.at_view("A", t)
         B = sch.at_view("B", t)
-        nl = np.array([sc.rho * np.tanh(x[0]), 0.0])
         w = sc.sigma_w * self.rng.standard_normal(2)
-        self.x = np.dot(A, x) + B[:, 0] * u + nl + w
+        if A.shape == (2, 2) and B.shape == (2, 1) and x.shape == (2,):
+            # x' = A x + B u + [rho tanh(x_0), 0] + w in Python floats (the same sums in the same order)
+            (a0, a1), (a2, a3) = A.tolist()
+            (b0,), (b1,) = B.tolist()
+            x0, x1 = x.tolist()
+            w0, w1 = w.tolist()
+            self.x = np.array([a0 * x0 + a1 * x1 + b0 * u + sc.rho * math.tanh(x0) + w0,
+                               a2 * x0 + a3 * x1 + b1 * u + 0.0 + w1])
+        else:
+            nl = np.array([sc.rho * np.tanh(x[0]), 0.0])
+            self.x = np.dot(A, x) + B[:, 0] * u + nl + w
         self.t += 1
