@@ -15,7 +15,7 @@ from cfdash.core.models.linear import pretrained_linear
 from cfdash.core.plant import ShiftSchedule
 from cfdash.core.registry import make_loop
 from cfdash.core.scenario import Shift
-from cfdash.core.tightening import plan_variances, propagate_cov
+from cfdash.core.tightening import _ti_variances, plan_variances, propagate_cov
 
 RNG = np.random.default_rng(7)
 
@@ -66,15 +66,25 @@ def _plain_update(model, pred, y):
 
 def test_memoised_linear_filter_is_the_plain_filter():
     model = pretrained_linear(get_scenario("abrupt"))
+    plain = model.clone()
+    plain.memo_covariances = False             # the same filter without its memo
     b = Belief(np.zeros(2), 0.01 * np.eye(2))
     for t in range(120):                       # through the covariance's fixed point (memo hits)
         u, y = float(RNG.uniform(-1, 1)), RNG.standard_normal(2) * 0.1
         pred = predict(model, b, u, t)
-        for got, want in zip((pred.z_mean, pred.z_cov, pred.o_mean, pred.o_cov), _plain_predict(model, b, u, t)):
-            assert np.array_equal(got, want)
+        want = predict(plain, b, u, t)
+        for got, w, m in zip((pred.z_mean, pred.z_cov, pred.o_mean, pred.o_cov),
+                             (want.z_mean, want.z_cov, want.o_mean, want.o_cov), _plain_predict(model, b, u, t)):
+            assert np.array_equal(got, w)
+            # the 2 x 2 closed form (Python floats) against numpy's BLAS products: rounding only
+            np.testing.assert_allclose(got, m, rtol=1e-13, atol=1e-16)
+        assert pred.z_cov[0, 1] == pred.z_cov[1, 0] and pred.o_cov[0, 1] == pred.o_cov[1, 0]
         b2 = update(model, pred, y)
+        b3 = update(plain, want, y)
         m, P = _plain_update(model, pred, y)
-        assert np.array_equal(b2.mean, m) and np.array_equal(b2.cov, P)
+        assert np.array_equal(b2.mean, b3.mean) and np.array_equal(b2.cov, b3.cov)
+        np.testing.assert_allclose(b2.mean, m, rtol=1e-13, atol=1e-16)
+        np.testing.assert_allclose(b2.cov, P, rtol=1e-13, atol=1e-16)
         b = b2
     assert not b.cov.flags.writeable          # memoised results are shared: read-only
 
@@ -89,8 +99,28 @@ def test_plan_variances_memo_and_stacked_propagation_match_the_list_form():
         cov0 = _spd()
         P = np.array(propagate_cov(cov0, [model.A] * N, [model.Q] * N))
         want = np.einsum("ij,kjl,il->ki", np.eye(2), P, np.eye(2)) + np.diag(np.zeros((2, 2)))
-        assert np.array_equal(plan_variances(model, cov0, trans, decs, zs, us), want)
-        assert np.array_equal(plan_variances(model, cov0, trans, decs, zs, us), want)   # from the memo
+        first = plan_variances(model, cov0, trans, decs, zs, us)
+        # the closed-form 2 x 2 recursion (Python floats) against numpy's BLAS products: rounding only
+        np.testing.assert_allclose(first, want, rtol=1e-13, atol=0)
+        assert np.array_equal(plan_variances(model, cov0, trans, decs, zs, us), first)   # from the memo
+    # a decoder other than the identity, and a time-varying stacked plan with a diagonal Q
+    D, Rx = np.array([[1.0, 0.2], [-0.1, 0.8]]), np.diag([0.01, 0.02])
+    got = _ti_variances(D, cov0, model.A, model.Q, Rx, N)
+    want = np.einsum("ij,kjl,il->ki", D, P, D) + np.diag(Rx)
+    np.testing.assert_allclose(got, want, rtol=1e-13, atol=0)
+    As = np.array([model.A + 0.01 * k * np.eye(2) for k in range(N)])
+    qv = 0.001 * (1.0 + RNG.random((N, 2)))
+    Ds = np.array([D + 0.05 * k for k in range(N)])
+    rxv = 0.001 * RNG.random((N, 2))
+    tv = Along(list(zip(As, As, As)), A=As, qvar=qv, at=(zs, us))
+    dv = Along(list(zip(Ds, Ds, Ds)), D=Ds, rxvar=rxv)
+    P = np.array(propagate_cov(cov0, list(As), [np.diag(q) for q in qv]))
+    want = np.einsum("kij,kjl,kil->ki", Ds, P, Ds) + rxv
+
+    class _TV:   # the deep family's declarations, with the linear family's numbers
+        time_invariant = constant_decoder = memo_covariances = False
+
+    np.testing.assert_allclose(plan_variances(_TV(), cov0, tv, dv, zs, us), want, rtol=1e-13, atol=0)  # type: ignore[arg-type]
 
 
 def _bmpc_problem():
@@ -145,3 +175,19 @@ def test_loop_reference_blocks_equal_the_scenario_reference():
         assert r_now == float(sc.reference(t))
         assert np.array_equal(ref[:, 0], sc.reference(np.arange(t + 1, t + loop.N + 1))) and not ref[:, 1].any()
 
+
+
+def test_shadow_filter_fixed_point_path_is_its_plain_step():
+    from cfdash.core.controllers import _Shadow
+
+    model = pretrained_linear(get_scenario("abrupt"))
+    fast, plain = _Shadow(model), _Shadow(model)
+    plain._fixed_point = lambda *a: None       # type: ignore[method-assign]   # never takes the short path
+    steady = 0
+    for t in range(200):
+        u, y = float(RNG.uniform(-1, 1)), RNG.standard_normal(2) * 0.1
+        steady += fast._fixed is not None and fast.belief is not None and fast.belief.cov is fast._fixed[-1]
+        assert fast.step(y, u, t) == plain.step(y, u, t)
+        assert fast.belief is not None and plain.belief is not None
+        assert np.array_equal(fast.belief.mean, plain.belief.mean) and np.array_equal(fast.belief.cov, plain.belief.cov)
+    assert steady > 100                        # the fixed point was reached and used

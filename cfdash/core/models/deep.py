@@ -178,7 +178,10 @@ class _Head:
         out = (a2 * m2) @ self.W3.T             # out = relu(a2) @ W3.T + b3
         out += self.b3
         # Jm_k = K + W3m diag(m2_k) W2 diag(m1_k) W1, batched over the n points
-        T = (self.W3[:dm][None] * m2[:, None, :]) @ self.W2
+        T0 = self.W3[:dm][None] * m2[:, None, :]
+        # one (n dm, H) @ (H, H) product instead of n stacked (dm, H) ones: the same numbers (OpenBLAS's
+        # rows do not depend on their neighbours here: 2160 of 2160 random masks, n = 1..400), 4 -> 1.6 us
+        T = (T0.reshape(-1, self.H) @ self.W2).reshape(T0.shape)
         T *= m1[:, None, :]
         J = T @ self.W1
         J += self.K[None]                       # == K[None] + J (the same sums, one order: commutative)
@@ -237,13 +240,18 @@ class DeepModel(LatentModel):
 
     # ---------------------------------------------------------------- LatentModel: local models
     def transition(self, z, u, t):
+        return self.transition_mean(z, u, t)[:3]
+
+    def transition_mean(self, z, u, t):
+        """The transition with the head's mean f(z, u) itself (not A z + B u + c, which rounds differently):
+        the observation head then meets, at the predicted mean, the very point `sensitivities` reads."""
         a = self._za(z, u)
         r = self.f.point(a)
         A = r.Jm[:, :self.nz]
         B = r.Jm[:, self.nz:]
         c = r.mean - np.dot(A, z) - B[:, 0] * u
         self._qcache[a.tobytes()] = r.var
-        return A, B, c
+        return A, B, c, r.mean
 
     def process_cov(self, z, u):
         a = self._za(z, u)
@@ -278,11 +286,10 @@ class DeepModel(LatentModel):
         A = Jm[:, :, :nz]
         B = Jm[:, :, nz:]
         c = mean - np.einsum("kij,kj->ki", A, a[:, :nz]) - B[:, :, 0] * a[:, nz:]
+        # (Q at these points travels as qvar; process_cov's cache is the filter's: its points are transition's,
+        # which stores them, and no process_cov call read a plan point's entry, 0 of 2697 on abrupt seed 0)
         if len(self._qcache) > 256:
             self._qcache.clear()
-        # Q at these points for process_cov; keys = each row's bytes (a is C-contiguous: slices of one buffer)
-        buf, w = a.tobytes(), 8 * (nz + 1)
-        self._qcache.update(zip([buf[i:i + w] for i in range(0, len(buf), w)], var))
         return Along(zip(A, B, c), A=A, B=B, c=c, qvar=var, at=(zs, us))   # items: views A[k], B[k], c[k]
 
     def decoders_along(self, zs):
