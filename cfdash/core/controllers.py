@@ -28,7 +28,18 @@ import numpy as np
 from .adaptation import AdaptConfig, AdaptPrior, AdaptState, adapt_step, carry_sensitivity
 from .bank import GAIN_ROWS, HYPOTHESIS_BLOCKS, HypothesisBank, HypothesisConfig
 from .bmpc import BMPC, MPCConfig, QPResult
-from .models.base import LOG2PI, Belief, LatentModel, Predictive, fast_init, gauss_logpdf, kalman_gain, predict, update
+from .models.base import (
+    LOG2PI,
+    Belief,
+    LatentModel,
+    Predictive,
+    fast_init,
+    gauss_logpdf,
+    kalman_gain,
+    predict,
+    update,
+    update_memo_hit,
+)
 from .records import Timing
 from .scenario import Scenario
 from .surprise import SurpriseMonitor, SurpriseStats
@@ -163,8 +174,7 @@ class _Shadow:
             return None
         (sa, sb), (_, sd) = S.tolist()
         det = sa * sd - sb * sb
-        key = (b"u", C.tobytes(), pred.z_cov.tobytes(), S.tobytes(), m.obs_cov().tobytes())
-        hit = m.__dict__.get("_cov_memo", {}).get(key)
+        hit = update_memo_hit(m, pred)
         if hit is None:
             return None
         return (tuple(A.ravel().tolist()), tuple(B.ravel().tolist()), tuple(c.tolist()), tuple(C.ravel().tolist()),

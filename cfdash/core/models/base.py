@@ -278,6 +278,14 @@ def _frozen(*arrs: np.ndarray) -> tuple:
     return arrs
 
 
+def _sandwich2(a: float, b: float, c: float, d: float, p: float, q: float,
+               s: float) -> tuple[float, float, float]:
+    """Entries (00, 01, 11) of M P M^T for M = [[a, b], [c, d]] and a symmetric P = [[p, q], [q, s]], in
+    Python floats (the filter's and the tightening's 2 x 2 arithmetic; the tightening's loops inline it)."""
+    r0, r1, r2, r3 = a * p + b * q, a * q + b * s, c * p + d * q, c * q + d * s
+    return r0 * a + r1 * b, r0 * c + r1 * d, r2 * c + r3 * d
+
+
 def _pred_covs(A: np.ndarray, P: np.ndarray, Q: np.ndarray, C: np.ndarray,
                R: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """(P', S) of the time update: P' = sym(A P A^T + Q), S = sym(C P' C^T + R). For 2 x 2 matrices in Python
@@ -287,16 +295,12 @@ def _pred_covs(A: np.ndarray, P: np.ndarray, Q: np.ndarray, C: np.ndarray,
         (a, b), (c, d) = A.tolist()
         (p, q), (_, s) = P.tolist()
         (q00, q01), (q10, q11) = Q.tolist()
-        r0, r1, r2, r3 = a * p + b * q, a * q + b * s, c * p + d * q, c * q + d * s
-        p00 = r0 * a + r1 * b + q00
-        p01 = r0 * c + r1 * d + 0.5 * (q01 + q10)
-        p11 = r2 * c + r3 * d + q11
+        x00, x01, x11 = _sandwich2(a, b, c, d, p, q, s)
+        p00, p01, p11 = x00 + q00, x01 + 0.5 * (q01 + q10), x11 + q11
         (a, b), (c, d) = C.tolist()
         (q00, q01), (q10, q11) = R.tolist()
-        r0, r1, r2, r3 = a * p00 + b * p01, a * p01 + b * p11, c * p00 + d * p01, c * p01 + d * p11
-        s00 = r0 * a + r1 * b + q00
-        s01 = r0 * c + r1 * d + 0.5 * (q01 + q10)
-        s11 = r2 * c + r3 * d + q11
+        x00, x01, x11 = _sandwich2(a, b, c, d, p00, p01, p11)
+        s00, s01, s11 = x00 + q00, x01 + 0.5 * (q01 + q10), x11 + q11
         return np.array([[p00, p01], [p01, p11]]), np.array([[s00, s01], [s01, s11]])
     Pp = _dot(_dot(A, P), A.T) + Q
     Pp = 0.5 * (Pp + Pp.T)
@@ -370,15 +374,24 @@ def _joseph(K: np.ndarray, IKC: np.ndarray, P: np.ndarray, R: np.ndarray) -> np.
         (p0, p1), (_, p3) = P.tolist()
         (k0, k1), (k2, k3) = K.tolist()
         (r0, r1), (r2, r3) = R.tolist()
-        r1 = 0.5 * (r1 + r2)
-        a0, a1, a2, a3 = l0 * p0 + l1 * p1, l0 * p1 + l1 * p3, l2 * p0 + l3 * p1, l2 * p1 + l3 * p3
-        b0, b1, b2, b3 = k0 * r0 + k1 * r1, k0 * r1 + k1 * r3, k2 * r0 + k3 * r1, k2 * r1 + k3 * r3
-        n00 = (a0 * l0 + a1 * l1) + (b0 * k0 + b1 * k1)
-        n01 = (a0 * l2 + a1 * l3) + (b0 * k2 + b1 * k3)
-        n11 = (a2 * l2 + a3 * l3) + (b2 * k2 + b3 * k3)
+        a00, a01, a11 = _sandwich2(l0, l1, l2, l3, p0, p1, p3)
+        b00, b01, b11 = _sandwich2(k0, k1, k2, k3, r0, 0.5 * (r1 + r2), r3)
+        n00, n01, n11 = a00 + b00, a01 + b01, a11 + b11
         return np.array([[n00, n01], [n01, n11]])
     Pn = _dot(_dot(IKC, P), IKC.T) + _dot(_dot(K, R), K.T)
     return 0.5 * (Pn + Pn.T)
+
+
+def _update_key(C: np.ndarray, P: np.ndarray, S: np.ndarray, R: np.ndarray) -> tuple:
+    return (b"u", C.tobytes(), P.tobytes(), S.tobytes(), R.tobytes())
+
+
+def update_memo_hit(model: LatentModel, pred: Predictive) -> tuple | None:
+    """`update`'s memoised (K, P_new) for this predictive, if it holds one (None otherwise)."""
+    d = model.__dict__.get("_cov_memo")
+    if d is None:
+        return None
+    return d.get(_update_key(pred.C, pred.z_cov, pred.o_cov, model.obs_cov()))
 
 
 def update(model: LatentModel, pred: Predictive, y: np.ndarray,
@@ -387,7 +400,7 @@ def update(model: LatentModel, pred: Predictive, y: np.ndarray,
     C, P, S = pred.C, pred.z_cov, pred.o_cov
     if model.memo_covariances and _steady(model, "_memo_C", C):
         R = model.obs_cov()
-        key = (b"u", C.tobytes(), P.tobytes(), S.tobytes(), R.tobytes())
+        key = _update_key(C, P, S, R)
         memo = _memo(model)
         hit = memo.get(key)
         if hit is None:
