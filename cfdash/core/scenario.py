@@ -31,6 +31,11 @@ class ScenarioError(ValueError):
         self.field = field
         self.message = message
 
+    def __reduce__(self) -> tuple[type[ScenarioError], tuple[str, str]]:
+        # pickled with its two arguments, so an error raised in a process-pool worker reaches the parent
+        # as itself (the default pickles args = (full text,) and cannot rebuild it: BrokenProcessPool)
+        return (ScenarioError, (self.field, self.message))
+
 
 def _mat(value: Any, shape: tuple[int, int], field: str) -> np.ndarray:
     try:

@@ -116,3 +116,17 @@ def test_same_seed_same_noise_for_every_controller():
         np.testing.assert_allclose(ya - xa, yb - xb, atol=1e-15)  # same measurement noise (C = I)
         a.step(0.3); b.step(-0.7)  # different inputs do not change the noise stream
     assert not np.allclose(a.x, b.x)
+
+
+def test_a_scenario_error_crosses_a_process_boundary():
+    # a pool worker's error is pickled back to the parent: it must rebuild with its field and message
+    import pickle
+    from concurrent.futures import ProcessPoolExecutor
+
+    e = pickle.loads(pickle.dumps(ScenarioError("shifts[0].tau", "must be > 0, got -1")))
+    assert isinstance(e, ScenarioError) and e.field == "shifts[0].tau" and str(e) == "shifts[0].tau: must be > 0, got -1"
+    with ProcessPoolExecutor(1) as ex:
+        fut = ex.submit(parse_scenario, {"name": "x", "plant": {"A": [[1, 0]], "B": [[0], [1]], "C": [[1, 0], [0, 1]]}})
+        with pytest.raises(ScenarioError) as ei:
+            fut.result()
+    assert ei.value.field.startswith("plant.A")
