@@ -108,6 +108,7 @@ class HypothesisConfig:
     gn_iters: int = 3             # Gauss-Newton iterations at the first fit of a sensor sub-family ...
     warm_iters: int = 1           # ... and at each later refit (warm-started from the last one)
     onset_steps: int = 8          # samples before the event kept for the change point (0: no onset term)
+    backoff_evidence: float = 3.0  # nats the onset must add to a sensor gain (`sensor_backoff`; 0: off)
     # the sub-families of the sensor hypothesis: a general C, a uniform gain, one channel's gain
     sensor_families: tuple[str, ...] = ("full", "uniform", "channel1", "channel2")
 
@@ -125,6 +126,8 @@ class HypothesisConfig:
                              f"got {list(self.sensor_families)}")
         if self.onset_steps < 0:
             raise ValueError(f"onset_steps must be >= 0, got {self.onset_steps}")
+        if self.backoff_evidence < 0:
+            raise ValueError(f"backoff_evidence must be >= 0, got {self.backoff_evidence}")
         if self.early_rivals < 1.0:
             raise ValueError(f"early_rivals must be >= 1, got {self.early_rivals}")
         if not 1 <= self.early_steps <= self.min_steps <= self.max_samples:
@@ -285,6 +288,11 @@ class HypothesisBank:
         self._c_est: np.ndarray | None = None
         self._theta: dict[str, np.ndarray] = {}        # each sensor sub-family's last fit (warm start)
         self._family_scores: dict[str, float] = {}
+        # the one-number sensor families' gain at their most likely change point (`_gain_scores`), and
+        # (that gain, what the onset adds to the family over the best sensor-keeping hypothesis) from the
+        # latest fit (`sensor_backoff`)
+        self._jump_g: dict[tuple[str, bool], float | None] = {}
+        self._backoff: dict[str, tuple[float | None, float]] = {}
         # a refit in progress: its parts and the window size it was taken at (`_fit_parts`)
         self._job: tuple[Generator[None, None, dict[str, float]], int] | None = None
         self._k = 0
@@ -368,6 +376,8 @@ class HypothesisBank:
         self._c_est = self._C0.copy()
         self._theta = {}
         self._family_scores = {}
+        self._jump_g = {}
+        self._backoff = {}
         self.sensor_family = {}
         self._scores = {}
         self._k = 0
@@ -607,7 +617,35 @@ class HypothesisBank:
                 sc0 = np.array([fam_sc0[(f, free_g)] for f in fams])
                 out0[hyp] = float(_logsumexp(sc0[None])[0] - np.log(len(sc0))) - self.cfg.c_prior
         self._scores0 = out0
+        if onset and "C" in hyps and fam_sc:
+            # what the onset adds to each one-number sensor family over what it adds to the best hypothesis
+            # that keeps the sensor (`sensor_backoff`)
+            rest = [k for k in out if "C" not in HYPOTHESIS_BLOCKS[k]]
+            r = max(rest, key=lambda k: out[k])
+            lead = out[r] - out0[r]
+            self._backoff = {f: (self._jump_g.get((f, False)), fam_sc[(f, False)] - fam_sc0[(f, False)] - lead)
+                             for f in GAIN_ROWS if (f, False) in fam_sc}
         return out
+
+    def sensor_backoff(self) -> list[tuple[str, float]]:
+        """The one-number sensor explanations the onset supports while the bank is open, whatever wins:
+        [(family, g)] for each uniform or one-channel gain g < 1 (its rows read g times what they read at
+        the event) whose onset term adds at least `backoff_evidence` nats over the best hypothesis that
+        keeps the sensor. g is the gain fitted at the family's most likely change point: the window's fit
+        plus one Gauss-Newton step on the jump there.
+
+        After a uniform sensor gain the window cannot tell it from an actuator gain (module doc), and the
+        window's own fit of g is weak (the scale of C is seen only through G = C B0: tuning
+        sensor-gain-080-x1-bound-105 seed 0, samples 10-20 after the change, g = 0.90, 1.05, 0.99 for a
+        true 0.80), while the jump at the change pins it (0.797, 0.801, 0.804), with 4-10 nats of
+        evidence, under the 8 + 8 a decision for C needs (c_prior, sensor_onset). Meanwhile the filter
+        reads the state as g x and the plan rides the bound with the true state at x_max / g: the
+        controller backs the bound off by (1 - g) x_max on the rows the family scales (`Controller.step`,
+        relative to the sensor the model has adapted to by then) until the bank closes."""
+        if not self.open or not self._backoff or self.cfg.backoff_evidence <= 0:
+            return []
+        return [(f, g) for f, (g, ev) in self._backoff.items()
+                if g is not None and ev >= self.cfg.backoff_evidence and 0.0 < g < 1.0]
 
     def _gain_batch(self, pairs: list[tuple[str, bool]], Sxx: np.ndarray, Sx1: np.ndarray) -> _GainBatch:
         """The one-number sub-families `pairs` (a uniform or one channel's gain, with G = C B0 or G free)
@@ -685,6 +723,9 @@ class HypothesisBank:
         ell = self._ell(X, W0, Wc, Wt, R / n, diag=m)                           # (K m,): ell[h, h % m]
         lw = _loglik_rss2(R, n)
         lc = (lw + ell).reshape(K, m)
+        # the gain at the most likely change point (column 0 is "no onset in sight": no jump gain then)
+        for pair, j, gj in zip(gb.pairs, np.argmax(lc, axis=1).tolist(), ths.tolist()):
+            self._jump_g[pair] = float(gj[j]) if j > 0 else None
         return _logsumexp(lc) - np.log(m) - pen, lw.reshape(K, m)[:, 0] - pen   # column 0: the window's fit
 
     def _sensor_score(self, fam: str, free_g: bool, X: np.ndarray | None, W0: np.ndarray, Sxx: np.ndarray,

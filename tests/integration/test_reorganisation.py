@@ -62,6 +62,23 @@ def test_innovation_inflation_tightens_while_the_model_is_wrong(variants):
     assert on[300:340].mean() > 1.2 * no[300:340].mean()      # larger margins once the innovations grow
 
 
+@pytest.mark.slow
+def test_the_sensor_backoff_keeps_a_sensor_gain_loss_off_the_bound(variants):
+    """C -> 0.8 I at a zero crossing of x1, |x1| <= 1.05: the filter reads 0.8 x and the plan rides the
+    first reference peak to x1 = 1.16 before the bank can decide C (4.5-9.6 nats of onset, 16 needed).
+    With the back-off the onset's gain (0.797-0.804) holds x1_hat under 0.8 x_max meanwhile."""
+    sc = load_scenario_file(str(SUITE / "sensor-gain-080-x1-bound-105.json"))
+    base = registry.get_controller("cf")
+    off = _variant(variants, "cf-no-backoff", hypotheses=replace(base.hypotheses, backoff_evidence=0.0))
+    seeds = (0, 1)
+    on = [registry.run_closed_loop(sc, "cf", seed=s).metrics for s in seeds]
+    no = [registry.run_closed_loop(sc, off, seed=s).metrics for s in seeds]
+    v_on, v_off = sum(m["violations"] for m in on), sum(m["violations"] for m in no)
+    assert v_off > 40 and v_on < 0.2 * v_off, (v_on, v_off)
+    # not bought with tracking: x1 no worse than without it
+    assert np.mean([m["rmse_x1_post"] for m in on]) < 1.05 * np.mean([m["rmse_x1_post"] for m in no])
+
+
 def test_a_wrong_adaptation_is_undone_when_it_predicts_worse_than_the_start():
     """Do no harm: corrupt the adapted model (A far off, hypothesis A) on a plant that never shifts;
     the shadow filter of the starting model predicts better, so the controller returns to it."""

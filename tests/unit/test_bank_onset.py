@@ -182,3 +182,63 @@ def test_a_refit_is_spread_over_steps_and_lands_the_whole_fit() -> None:
         assert got.keys() == want.keys()
         for k in want:
             assert abs(got[k] - want[k]) < 1e-9, k
+
+
+def _backoff(ys: np.ndarray, us: np.ndarray, lag: int = 2, upto: int = 30,
+             cfg: HypothesisConfig | None = None) -> tuple[list[list[tuple[str, float]]], float]:
+    """`sensor_backoff` after each of the first `upto` samples after the bank opens, and the largest
+    evidence the onset gave a one-number sensor gain below 1 over that time."""
+    bank = HypothesisBank(cfg or HypothesisConfig())
+    t_open = T_CHANGE + lag
+    out, best = [], -np.inf
+    for t in range(t_open + upto):
+        if t == t_open:
+            bank.start(_model(), ys[t - 1], t)
+        bank.observe(ys[t], us[t - 1] if t else 0.0, t, t_open)
+        if t >= t_open:
+            out.append(bank.sensor_backoff())
+            best = max([best] + [ev for g, ev in bank._backoff.values() if g is not None and g < 1.0])
+    return out, best
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_the_sensor_backoff_reads_the_gain_from_the_jump(seed: int) -> None:
+    # a uniform sensor gain: from the first fit on (10 samples) the onset supports a gain of ~0.75,
+    # whatever the winner (the window's own fit of the gain is far weaker: the scale of C shows only in G)
+    got, _ = _backoff(*_data(*SENSOR_GAIN, seed=seed))
+    assert not any(got[:9])                                  # no fit before early_steps samples
+    uniform = [dict(step).get("uniform") for step in got[10:]]
+    assert all(g is not None and abs(g - 0.75) < 0.05 for g in uniform), got[10:]
+
+
+@pytest.mark.parametrize("seed", range(4))
+@pytest.mark.parametrize("change", ["actuator", "dynamics"])
+def test_the_backoff_evidence_is_the_jump(seed: int, change: str) -> None:
+    # the same output-space model after the change (an actuator gain) or a dynamics change: no jump, so
+    # what the onset gives a sensor gain is chance (up to 4.4 nats here) against 26-115 nats for the
+    # sensor gain of the same size on the same noise
+    A2 = np.array([[0.9, 0.24], [-0.18, 0.91]])
+    args = ACTUATOR_GAIN if change == "actuator" else (A2, B0, C0)
+    _, other = _backoff(*_data(*args, seed=seed))
+    _, sensor = _backoff(*_data(*SENSOR_GAIN, seed=seed))
+    assert sensor > other + 20.0, (sensor, other)
+    # and with the onset term off there is nothing to back off for
+    got, _ = _backoff(*_data(*SENSOR_GAIN, seed=seed), cfg=HypothesisConfig(onset_steps=0))
+    assert not any(got)
+    got, _ = _backoff(*_data(*SENSOR_GAIN, seed=seed), cfg=HypothesisConfig(backoff_evidence=0.0))
+    assert not any(got)
+
+
+def test_a_sensor_gain_above_one_is_not_backed_off_for() -> None:
+    # a sensor reading high makes the estimate read high: the bound holds with room to spare; what the
+    # onset supports is a gain of 1.3 (the 0.9 of one channel at 3 samples is chance, below)
+    bank = HypothesisBank(HypothesisConfig())
+    ys, us = _data(A0, B0, 1.3 * C0, seed=1)
+    t_open = T_CHANGE + 2
+    for t in range(t_open + 30):
+        if t == t_open:
+            bank.start(_model(), ys[t - 1], t)
+        bank.observe(ys[t], us[t - 1] if t else 0.0, t, t_open)
+    g, ev = bank._backoff["uniform"]
+    assert g is not None and abs(g - 1.3) < 0.05 and ev > 10.0
+    assert bank.sensor_backoff() == []
