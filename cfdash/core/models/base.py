@@ -112,6 +112,8 @@ class LatentModel(ABC):
     # the filter's covariance recursion depends on the model's matrices and the covariance only (a
     # linear model): the filter and the tightening may memoise it on those numbers (read-only results)
     memo_covariances: bool = False
+    # the model has `predict_point(z, u)` -> (A, B, f(z, u), diag of Q, C, d, R) for `predict` (the deep family)
+    fused_predict: bool = False
 
     @property
     def has_sensitivities(self) -> bool:
@@ -308,8 +310,36 @@ def _pred_covs(A: np.ndarray, P: np.ndarray, Q: np.ndarray, C: np.ndarray,
     return Pp, 0.5 * (S + S.T)
 
 
+def _predict_fused(model: LatentModel, b: Belief, u: float) -> Predictive | None:
+    """`predict` for a model with `predict_point` (diagonal Q and R, the mean from the model): the same float
+    arithmetic as the general path below with Q = diag(qvar), R = diag(rvar) (their zero off-diagonal entries
+    added as there, so the same numbers, signed zeros included), without building Q or the offset c.
+    None when a matrix is not 2 x 2 (the caller takes the general path)."""
+    A, B, zm, qv, C, d, R = model.predict_point(b.mean, u)  # type: ignore[attr-defined]
+    if A.shape != (2, 2) or B.shape != (2, 1) or C.shape != (2, 2) or R.shape != (2, 2) or len(qv) != 2:
+        return None
+    (a, b_), (c, d_) = A.tolist()
+    (p, q), (_, s) = b.cov.tolist()
+    q00, q11 = qv.tolist()
+    x00, x01, x11 = _sandwich2(a, b_, c, d_, p, q, s)
+    p00, p01, p11 = x00 + q00, x01 + 0.5 * (0.0 + 0.0), x11 + q11
+    (c0, c1), (c2, c3) = C.tolist()
+    (r00, r01), (r10, r11) = R.tolist()
+    x00, x01, x11 = _sandwich2(c0, c1, c2, c3, p00, p01, p11)
+    s00, s01, s11 = x00 + r00, x01 + 0.5 * (r01 + r10), x11 + r11
+    z0, z1 = zm.tolist()
+    d0, d1 = d.tolist()
+    return Predictive(zm, np.array([[p00, p01], [p01, p11]]),
+                      np.array([c0 * z0 + c1 * z1 + d0, c2 * z0 + c3 * z1 + d1]),
+                      np.array([[s00, s01], [s01, s11]]), C)
+
+
 def predict(model: LatentModel, b: Belief, u: float, t: int) -> Predictive:
     """EKF time update and observation predictive: z' = f(z,u), P' = A P A^T + Q, S = C P' C^T + R."""
+    if model.fused_predict:
+        pr = _predict_fused(model, b, u)
+        if pr is not None:
+            return pr
     A, B, c, zm = model.transition_mean(b.mean, u, t)
     two = A.shape == (2, 2) and B.shape == (2, 1)
     if zm is not None:

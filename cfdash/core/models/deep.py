@@ -39,6 +39,7 @@ from .base import LOG2PI, Along, Belief, GradInfo, LatentModel, gauss_logpdf
 
 _dot = np.dot   # == `@` on 1-D/2-D operands (the same BLAS call)
 _F64 = np.float64
+_greater, _mul, _exp = np.greater, np.multiply, np.exp
 try:   # the ufunc np.clip calls, without its Python-level argument handling (numpy >= 2 layout)
     _clip = np._core.umath.clip  # type: ignore[attr-defined]
 except AttributeError:  # pragma: no cover - another numpy layout
@@ -58,13 +59,15 @@ def _diag(v: np.ndarray) -> np.ndarray:
 class _Point:
     """One head evaluated at one point: mean (dm,), var (dm,), Jm = d mean / d a (dm, din),
     J (2 dm, din) = d [mean; lv] / d a before clamping, live (dm,) = lv not clamped, h2 (H,) and
-    M = d h2 / d a (H, din). `live` is computed on first use (only the full gradient reads it)."""
+    M = d h2 / d a (H, din). `live` and `Vm` = diag(var) (dm, dm) are computed on first use (only the full
+    gradient reads `live`; the filter's R and the decoder's Rx read `Vm`, read-only, shared by the calls)."""
 
-    __slots__ = ("mean", "var", "Jm", "J", "_lv", "_live", "h2", "M")
+    __slots__ = ("mean", "var", "Jm", "J", "_lv", "_live", "h2", "M", "_Vm")
 
     def __init__(self, mean, var, Jm, J, lv, h2, M):
         self.mean, self.var, self.Jm, self.J, self._lv, self.h2, self.M = mean, var, Jm, J, lv, h2, M
         self._live = None
+        self._Vm = None
 
     @property
     def live(self) -> np.ndarray:
@@ -74,6 +77,15 @@ class _Point:
             live.setflags(write=False)
             self._live = live
         return self._live
+
+    @property
+    def Vm(self) -> np.ndarray:
+        """_diag(var), once per point (read-only)."""
+        V = self._Vm
+        if V is None:
+            V = self._Vm = _diag(self.var)
+            V.setflags(write=False)
+        return V
 
     @property
     def Jlv(self) -> np.ndarray:
@@ -102,6 +114,8 @@ class _Head:
         self._points: dict[bytes, _Point] = {}
         self._X0 = np.zeros((self.din + self.H, 1 + self.din))
         self._X0[:self.din, 1:] = np.eye(self.din)
+        self._m1 = np.empty(self.W1.shape[0])    # scratch: the masks of `_features`
+        self._m2 = np.empty(self.W2.shape[0])
         self.refresh()
 
     def refresh(self) -> None:
@@ -119,19 +133,23 @@ class _Head:
         X = self._memo.get(key)
         if X is not None:
             return X
+        return self._features(a, key)
+
+    def _features(self, a: np.ndarray, key: bytes) -> np.ndarray:
         din = self.din
         # the arithmetic of W1 a + b1, relu, W2 h1 + b2, relu, diag(m2) W2 diag(m1) W1 (the same BLAS
-        # calls and products: a {0, 1} mask as floats multiplies as the boolean one does), fewer temporaries
+        # calls and products: a {0, 1} mask as floats multiplies as the boolean one does), fewer temporaries;
+        # the masks are written by the comparison itself into scratch arrays of the head (read here only)
         a1 = _dot(self.W1, a)
         a1 += self.b1
-        m1 = (a1 > 0.0).astype(_F64)
+        m1 = _greater(a1, 0.0, out=self._m1)    # == (a1 > 0.0).astype(float64)
         a2 = _dot(self.W2, a1 * m1)
         a2 += self.b2
-        m2 = (a2 > 0.0).astype(_F64)
+        m2 = _greater(a2, 0.0, out=self._m2)
         X = self._X0.copy()                     # [[., I], [., .]]
         X[:din, 0] = a
-        np.multiply(a2, m2, out=X[din:, 0])
-        np.multiply(m2[:, None], _dot(self.W2, m1[:, None] * self.W1), out=X[din:, 1:])
+        _mul(a2, m2, out=X[din:, 0])
+        _mul(m2[:, None], _dot(self.W2, m1[:, None] * self.W1), out=X[din:, 1:])
         X.setflags(write=False)
         if len(self._memo) > 256:
             self._memo.clear()
@@ -146,11 +164,13 @@ class _Head:
         if pt is not None:
             return pt
         dm, din = self.dm, self.din
-        X = self.features(a)
-        R = self._Wa @ X
+        X = self._memo.get(key)
+        if X is None:
+            X = self._features(a, key)
+        R = _dot(self._Wa, X)                   # == self._Wa @ X (the same BLAS call, 2-D)
         out = R[:, 0] + self.b3
         lv = out[dm:]
-        var = np.exp(_clip(lv, LV_MIN, LV_MAX))   # == exp(minimum(maximum(lv, LV_MIN), LV_MAX))
+        var = _exp(_clip(lv, LV_MIN, LV_MAX))   # == exp(minimum(maximum(lv, LV_MIN), LV_MAX))
         R.setflags(write=False)
         out.setflags(write=False)
         var.setflags(write=False)
@@ -206,6 +226,7 @@ class DeepModel(LatentModel):
 
     family = "deep"
     adaptive = True
+    fused_predict = True
 
     def __init__(self, params: dict[str, np.ndarray], meta: dict, adapt: str = "skip"):
         if adapt not in ("skip", "head"):
@@ -263,8 +284,21 @@ class DeepModel(LatentModel):
     def observation(self, z, t):
         z = np.asarray(z, float)
         r = self.o.point(z)
-        self._R_last = _diag(r.var)
+        self._R_last = r.Vm
         return r.Jm, r.mean - np.dot(r.Jm, z)
+
+    def predict_point(self, z: np.ndarray, u: float) -> tuple:
+        """What `predict` reads of `transition_mean(z, u)`, `process_cov(z, u)`, `observation(zm)` and
+        `obs_cov()`, with the same numbers, in one call: (A, B, zm, qvar, C, d, R), Q = diag(qvar). The offset c
+        of the transition (which the filter does not read when it has the mean) is not formed."""
+        a = self._za(z, u)
+        rf = self.f.point(a)
+        Jf = rf.Jm
+        zm = rf.mean
+        ro = self.o.point(zm)
+        C = ro.Jm
+        R = self._R_last = ro.Vm
+        return Jf[:, :self.nz], Jf[:, self.nz:], zm, rf.var, C, ro.mean - np.dot(C, zm), R
 
     def obs_cov(self):
         """R at the point of the last `observation` call (the EKF always calls them in that order)."""
@@ -275,7 +309,7 @@ class DeepModel(LatentModel):
     def decoder(self, z):
         z = np.asarray(z, float)
         r = self.d.point(z)
-        return r.Jm, r.mean - np.dot(r.Jm, z), _diag(r.var)
+        return r.Jm, r.mean - np.dot(r.Jm, z), r.Vm
 
     def transitions_along(self, zs, us, t):
         n, nz = len(us), self.nz
