@@ -112,6 +112,7 @@ class _Head:
         self.H = self.W1.shape[0]
         self._memo: dict[bytes, np.ndarray] = {}
         self._points: dict[bytes, _Point] = {}
+        self._by_weights: dict[bytes, dict[bytes, _Point]] = {}
         self._X0 = np.zeros((self.din + self.H, 1 + self.din))
         self._X0[:self.din, 1:] = np.eye(self.din)
         self._m1 = np.empty(self.W1.shape[0])    # scratch: the masks of `_features`
@@ -119,13 +120,28 @@ class _Head:
         self.refresh()
 
     def refresh(self) -> None:
-        """Rebuild the stacked output weights after K, W3 or b3 changed."""
-        self._points = {}   # points evaluated under the old output weights
+        """Rebuild the stacked output weights after K, W3 or b3 changed. The point memo is the one of these
+        output weights (`_by_weights`, shared with the head's clones: a copy of the model at the same theta,
+        the do-no-harm reference before the first adaptation, meets the same points)."""
         dm, din = self.dm, self.din
         Wa = np.zeros((2 * dm, din + self.H))
         Wa[:dm, :din] = self.K
         Wa[:, din:] = self.W3
         self._Wa = Wa
+        wkey = Wa.tobytes() + self.b3.tobytes()
+        pts = self._by_weights.get(wkey)
+        if pts is None:
+            if len(self._by_weights) > 8:
+                self._by_weights.clear()
+            pts = self._by_weights[wkey] = {}
+        self._points = pts
+
+    def share_memos(self, other: _Head) -> None:
+        """Use other's memos (a head of a clone: the same W1, b1, W2, b2, so the same features at a point, and
+        points keyed by their output weights)."""
+        self._memo = other._memo
+        self._by_weights = other._by_weights
+        self.refresh()
 
     def features(self, a: np.ndarray) -> np.ndarray:
         """X = [[a, I], [h2, M]] (din + H, 1 + din), memoised."""
@@ -175,9 +191,10 @@ class _Head:
         out.setflags(write=False)
         var.setflags(write=False)
         pt = _Point(out[:dm], var, R[:dm, 1:], R[:, 1:], lv, X[din:, 0], X[din:, 1:])
-        if len(self._points) > 64:
-            self._points = {}
-        self._points[key] = pt
+        pts = self._points
+        if len(pts) > 64:
+            pts.clear()
+        pts[key] = pt
         return pt
 
     def var(self, a: np.ndarray) -> np.ndarray:
@@ -344,7 +361,10 @@ class DeepModel(LatentModel):
         return Belief(z, 0.01 * np.eye(self.nz))
 
     def clone(self) -> DeepModel:
-        return DeepModel(self.params, self.meta, self.adapt)
+        m = DeepModel(self.params, self.meta, self.adapt)
+        for mine, theirs in ((self.f, m.f), (self.o, m.o), (self.d, m.d)):
+            theirs.share_memos(mine)
+        return m
 
     # ---------------------------------------------------------------- adaptation
     def get_params(self) -> np.ndarray:
