@@ -31,6 +31,11 @@ try:   # the ufunc np.clip calls, without its Python-level argument handling (nu
     _clip = np._core.umath.clip  # type: ignore[attr-defined]
 except AttributeError:  # pragma: no cover - another numpy layout
     _clip = np.clip
+try:   # np.einsum without optimize calls this (numpy >= 2 layout): the same function, less argument handling
+    from numpy._core._multiarray_umath import c_einsum as _einsum
+except ImportError:  # pragma: no cover - another numpy layout
+    _einsum = np.einsum
+_take = np.take
 _OK = (osqp.SolverStatus.OSQP_SOLVED, osqp.SolverStatus.OSQP_SOLVED_INACCURATE)
 _ALGEBRA: list[dict] = []
 
@@ -173,6 +178,7 @@ class BMPC:
         self.slotvalP[self.slot_Pu] = 2.0 * cfg.R
         self.slotvalP[self.slot_Ps] = 2.0 * cfg.slack_l2
         self.triu = np.triu_indices(nz)
+        self._triu_flat = self.triu[0] * nz + self.triu[1]   # the same entries of each k's flattened (nz, nz)
         self.l = np.full(nrow, -INF)
         self.u = np.full(nrow, INF)
         self.q = np.zeros(self.nv)
@@ -304,9 +310,10 @@ class BMPC:
                 Ds = np.array([d[0] for d in decs])
                 es = np.array([d[1] for d in decs])
             Ax[pos["D"]] = Ds
-            QD = np.einsum("ij,kjz->kiz", self.Qx, Ds)
-            H = 2.0 * np.einsum("kiz,kiw->kzw", Ds, QD)
-            vals = H[:, self.triu[0], self.triu[1]]
+            QD = _einsum("ij,kjz->kiz", self.Qx, Ds)
+            H = _einsum("kiz,kiw->kzw", Ds, QD)
+            H *= 2.0                             # == 2.0 * einsum(...)
+            vals = _take(H.reshape(N, nz * nz), self._triu_flat, 1)   # == H[:, triu[0], triu[1]]
             # == not np.array_equal(self.slotvalP[self._slots["Pz"]], vals), against a copy of those slots
             D_changed = not bool((self._pz_now == vals).all())
         np.subtract(self.x_max - beta, es, out=self._hi)
@@ -325,7 +332,7 @@ class BMPC:
             else:
                 self._q_z[:] = 2.0 * np.einsum("kiz,ki->kz", QD, w)
         else:
-            self._q_z[:] = 2.0 * np.einsum("kiz,ki->kz", QD, w)
+            np.multiply(2.0, _einsum("kiz,ki->kz", QD, w), out=self._q_z)   # == [:] = 2.0 * einsum(...)
         sv_ = self._solver
         # A is sent only when it changed (or P did): OSQP unscales and rescales its data on a matrix update,
         # so an unchanged A resent moves later solutions by rounding (through the solver's termination

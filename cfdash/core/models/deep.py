@@ -39,7 +39,11 @@ from .base import LOG2PI, Along, Belief, GradInfo, LatentModel, gauss_logpdf
 
 _dot = np.dot   # == `@` on 1-D/2-D operands (the same BLAS call)
 _F64 = np.float64
-_greater, _mul, _exp = np.greater, np.multiply, np.exp
+_mul, _exp = np.multiply, np.exp
+try:   # np.einsum without optimize calls this (numpy >= 2 layout): the same function, less argument handling
+    from numpy._core._multiarray_umath import c_einsum as _einsum
+except ImportError:  # pragma: no cover - another numpy layout
+    _einsum = np.einsum
 try:   # the ufunc np.clip calls, without its Python-level argument handling (numpy >= 2 layout)
     _clip = np._core.umath.clip  # type: ignore[attr-defined]
 except AttributeError:  # pragma: no cover - another numpy layout
@@ -115,8 +119,8 @@ class _Head:
         self._by_weights: dict[bytes, dict[bytes, _Point]] = {}
         self._X0 = np.zeros((self.din + self.H, 1 + self.din))
         self._X0[:self.din, 1:] = np.eye(self.din)
-        self._m1 = np.empty(self.W1.shape[0])    # scratch: the masks of `_features`
-        self._m2 = np.empty(self.W2.shape[0])
+        # views `batch` reads (of arrays written only in place, so they stay current)
+        self._views = (self.W1.T, self.W2.T, self.W3.T, self.K.T, self.W3[:self.dm][None], self.K[None])
         self.refresh()
 
     def refresh(self) -> None:
@@ -154,14 +158,13 @@ class _Head:
     def _features(self, a: np.ndarray, key: bytes) -> np.ndarray:
         din = self.din
         # the arithmetic of W1 a + b1, relu, W2 h1 + b2, relu, diag(m2) W2 diag(m1) W1 (the same BLAS
-        # calls and products: a {0, 1} mask as floats multiplies as the boolean one does), fewer temporaries;
-        # the masks are written by the comparison itself into scratch arrays of the head (read here only)
+        # calls and products: a {0, 1} mask as floats multiplies as the boolean one does), fewer temporaries
         a1 = _dot(self.W1, a)
         a1 += self.b1
-        m1 = _greater(a1, 0.0, out=self._m1)    # == (a1 > 0.0).astype(float64)
+        m1 = (a1 > 0.0).astype(_F64)
         a2 = _dot(self.W2, a1 * m1)
         a2 += self.b2
-        m2 = _greater(a2, 0.0, out=self._m2)
+        m2 = (a2 > 0.0).astype(_F64)
         X = self._X0.copy()                     # [[., I], [., .]]
         X[:din, 0] = a
         _mul(a2, m2, out=X[din:, 0])
@@ -205,25 +208,31 @@ class _Head:
     def batch(self, a: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """a (n, din) -> mean (n, dm), var (n, dm), Jm (n, dm, din)."""
         dm = self.dm
-        # the products of the plain form (in comments), with {0, 1} float masks and in-place sums
-        a1 = a @ self.W1.T                      # a1 = a @ W1.T + b1
+        # the products of the plain form (in comments), with {0, 1} float masks and in-place sums; np.dot is
+        # `@`'s BLAS call on 2-D operands (11760 of 11760 random cases, n = 1..400, these shapes), without
+        # matmul's dispatch; the weights' transposed views are taken once (`_views`: K, W1, W2, W3 are only
+        # ever written in place)
+        W1T, W2T, W3T, KT, W3m, K3 = self._views
+        a1 = _dot(a, W1T)                       # a1 = a @ W1.T + b1
         a1 += self.b1
         m1 = (a1 > 0.0).astype(_F64)
-        a2 = (a1 * m1) @ self.W2.T              # a2 = relu(a1) @ W2.T + b2
+        a2 = _dot(a1 * m1, W2T)                 # a2 = relu(a1) @ W2.T + b2
         a2 += self.b2
         m2 = (a2 > 0.0).astype(_F64)
-        out = (a2 * m2) @ self.W3.T             # out = relu(a2) @ W3.T + b3
+        out = _dot(a2 * m2, W3T)                # out = relu(a2) @ W3.T + b3
         out += self.b3
         # Jm_k = K + W3m diag(m2_k) W2 diag(m1_k) W1, batched over the n points
-        T0 = self.W3[:dm][None] * m2[:, None, :]
+        T0 = W3m * m2[:, None, :]
         # one (n dm, H) @ (H, H) product instead of n stacked (dm, H) ones: the same numbers (OpenBLAS's
         # rows do not depend on their neighbours here: 2160 of 2160 random masks, n = 1..400), 4 -> 1.6 us
-        T = (T0.reshape(-1, self.H) @ self.W2).reshape(T0.shape)
+        T = _dot(T0.reshape(-1, self.H), self.W2).reshape(T0.shape)
         T *= m1[:, None, :]
         J = T @ self.W1
-        J += self.K[None]                       # == K[None] + J (the same sums, one order: commutative)
-        var = np.exp(_clip(out[:, dm:], LV_MIN, LV_MAX))
-        return a @ self.K.T + out[:, :dm], var, J
+        J += K3                                 # == K[None] + J (the same sums, one order: commutative)
+        var = _exp(_clip(out[:, dm:], LV_MIN, LV_MAX))
+        mean = _dot(a, KT)
+        mean += out[:, :dm]                     # == a @ K.T + out[:, :dm]
+        return mean, var, J
 
 
 def _logpdf2(e: np.ndarray, S: np.ndarray) -> tuple[float, np.ndarray, np.ndarray]:
@@ -336,7 +345,8 @@ class DeepModel(LatentModel):
         mean, var, Jm = self.f.batch(a)
         A = Jm[:, :, :nz]
         B = Jm[:, :, nz:]
-        c = mean - np.einsum("kij,kj->ki", A, a[:, :nz]) - B[:, :, 0] * a[:, nz:]
+        c = mean - _einsum("kij,kj->ki", A, a[:, :nz])
+        c -= B[:, :, 0] * a[:, nz:]             # == mean - einsum(...) - B[:, :, 0] * a[:, nz:]
         # (Q at these points travels as qvar; process_cov's cache is the filter's: its points are transition's,
         # which stores them, and no process_cov call read a plan point's entry, 0 of 2697 on abrupt seed 0)
         if len(self._qcache) > 256:
@@ -346,10 +356,11 @@ class DeepModel(LatentModel):
     def decoders_along(self, zs):
         zs = np.asarray(zs, float)
         mean, var, Jm = self.d.batch(zs)
-        e = mean - np.einsum("kij,kj->ki", Jm, zs)
+        e = mean
+        e -= _einsum("kij,kj->ki", Jm, zs)      # == mean - einsum(...) (mean is batch's own array)
         n, d = var.shape
         Rx = np.zeros((n, d, d))
-        Rx[:, np.arange(d), np.arange(d)] = var     # _diag(var[k]) for every k at once
+        Rx.reshape(n, d * d)[:, ::d + 1] = var  # _diag(var[k]) for every k at once
         return Along(zip(Jm, e, Rx), D=Jm, e=e, rxvar=var)   # items: views Jm[k], e[k], Rx[k]
 
     def initial_belief(self) -> Belief:
