@@ -269,6 +269,7 @@ class DeepModel(LatentModel):
         self.o = _Head(p, "obs")
         self.d = _Head(p, "dec")
         self._qcache: dict[bytes, np.ndarray] = {}
+        self._set_b: bytes | None = None   # theta's bytes as `set_params` last wrote them (get_params' bytes)
         self._R_last: np.ndarray | None = None
         nz, ny, H = self.nz, self.ny, self.hidden
         if adapt == "skip":
@@ -390,8 +391,12 @@ class DeepModel(LatentModel):
         theta = np.asarray(theta, float)
         if theta.shape != (self._p,):
             raise ValueError(f"theta must have shape ({self._p},), got {theta.shape}")
-        if theta.tobytes() == self.get_params().tobytes():
+        tb = theta.tobytes()
+        last = self._set_b
+        if tb == (last if last is not None else self.get_params().tobytes()):
+            self._set_b = tb
             return   # the same bits: the heads' point memos stay valid (a step that moved nothing)
+        self._set_b = tb   # what this call writes (theta's entries are only ever written here)
         f, o, nz, ny, H = self.f, self.o, self.nz, self.ny, self.hidden
         if self.adapt == "skip":
             f.K[:, :nz] = theta[:nz * nz].reshape(nz, nz)
