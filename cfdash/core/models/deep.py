@@ -39,7 +39,7 @@ from .base import LOG2PI, Along, Belief, GradInfo, LatentModel, gauss_logpdf
 
 _dot = np.dot   # == `@` on 1-D/2-D operands (the same BLAS call)
 _F64 = np.float64
-_mul, _exp = np.multiply, np.exp
+_mul, _exp, _frombuffer = np.multiply, np.exp, np.frombuffer
 try:   # np.einsum without optimize calls this (numpy >= 2 layout): the same function, less argument handling
     from numpy._core._multiarray_umath import c_einsum as _einsum
 except ImportError:  # pragma: no cover - another numpy layout
@@ -380,6 +380,8 @@ class DeepModel(LatentModel):
 
     # ---------------------------------------------------------------- adaptation
     def get_params(self) -> np.ndarray:
+        if self._set_b is not None:   # theta as set_params last wrote it (its entries change nowhere else)
+            return _frombuffer(self._set_b).copy()
         f, o, nz, ny = self.f, self.o, self.nz, self.ny
         if self.adapt == "skip":
             return np.concatenate((f.K[:, :nz], f.K[:, nz], o.K), axis=None)   # each flattened, row-major
@@ -473,9 +475,18 @@ class DeepModel(LatentModel):
         rf = self.f.point(self._za(mu, u))
         zp = rf.mean
         ro = self.o.point(zp)
-        if self.adapt == "skip":
+        nz, ny, p = self.nz, self.ny, self._p
+        if self.adapt == "skip" and nz == 2 and ny == 2:
+            # the loop below for nz = ny = 2 (p = 10), the same entries from one nested list each
+            m0, m1 = mu.tolist()
+            z0, z1 = zp.tolist()
+            u = float(u)
+            dzp = np.array([[m0, m1, 0.0, 0.0, u, 0.0, 0.0, 0.0, 0.0, 0.0],
+                            [0.0, 0.0, m0, m1, 0.0, u, 0.0, 0.0, 0.0, 0.0]])
+            dod = np.array([[0.0, 0.0, 0.0, 0.0, 0.0, 0.0, z0, z1, 0.0, 0.0],
+                            [0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, z0, z1]])
+        elif self.adapt == "skip":
             # the two of `_dtheta`'s four this needs, the same entries (d A and d C are not built)
-            nz, ny, p = self.nz, self.ny, self._p
             dzp = np.zeros((nz, p))
             dod = np.zeros((ny, p))
             for i in range(nz):
