@@ -113,3 +113,48 @@ def test_linear_fit_is_shared_by_the_same_base_plant():
     for other in (sc, sc.with_steps(77), get_scenario("obs-drift")):
         got = pretrained_linear(other)
         assert all(getattr(got, k).tobytes() == getattr(want, k).tobytes() for k in "ABCQR")
+
+
+def test_fused_predict_equals_the_general_path(deep):
+    """`predict` through `DeepModel.predict_point` against the general path (transition_mean, process_cov,
+    observation, obs_cov), bit for bit, on a model with its own memos."""
+    from cfdash.core.models.base import Belief, predict
+
+    m = deep.clone()
+    for _ in range(200):
+        M = RNG.standard_normal((2, 2))
+        b = Belief(RNG.standard_normal(2), M @ M.T + 0.01 * np.eye(2))
+        u = float(RNG.standard_normal())
+        got = predict(m, b, u, 0)
+        R_got = m.obs_cov()
+        m.fused_predict = False   # the instance attribute shadows the class's
+        try:
+            want = predict(m, b, u, 0)
+        finally:
+            del m.fused_predict
+        assert _same((got.z_mean, got.z_cov, got.o_mean, got.o_cov, got.C, R_got),
+                     (want.z_mean, want.z_cov, want.o_mean, want.o_cov, want.C, m.obs_cov()))
+
+
+def test_clones_share_memos_without_changing_numbers(deep):
+    """A clone meets its original's memoised points only under the same output weights: after either moves
+    theta, each model's points are those of a model built afresh at its theta."""
+    from cfdash.core.models.deep import DeepModel
+
+    orig = deep.clone()
+    twin = orig.clone()
+    assert twin.f._memo is orig.f._memo
+    a = np.array([0.2, -0.1, 0.4])
+    assert twin.f.point(a) is orig.f.point(a)           # the same weights: one point
+    theta = orig.get_params()
+    theta[:4] += 0.01 * RNG.standard_normal(4)
+    orig.set_params(theta)
+    fresh = DeepModel(orig.params, orig.meta, orig.adapt)
+    for m, ref in ((orig, fresh), (twin, DeepModel(twin.params, twin.meta, twin.adapt))):
+        for h, hr in ((m.f, ref.f), (m.o, ref.o)):
+            x = a if h.din == 3 else a[:2]
+            p, q = h.point(x), hr.point(x)
+            assert _same((p.mean, p.var, p.Jm, p.J), (q.mean, q.var, q.Jm, q.J))
+    assert orig.get_params().tobytes() == theta.tobytes()
+    assert orig.get_params() is not orig.get_params()   # a fresh, writable array each call
+    assert orig.get_params().flags.writeable
