@@ -39,6 +39,11 @@ from .base import LOG2PI, Along, Belief, GradInfo, LatentModel, gauss_logpdf
 
 _dot = np.dot   # == `@` on 1-D/2-D operands (the same BLAS call)
 _F64 = np.float64
+_mul, _exp, _frombuffer = np.multiply, np.exp, np.frombuffer
+try:   # np.einsum without optimize calls this (numpy >= 2 layout): the same function, less argument handling
+    from numpy._core._multiarray_umath import c_einsum as _einsum
+except ImportError:  # pragma: no cover - another numpy layout
+    _einsum = np.einsum
 try:   # the ufunc np.clip calls, without its Python-level argument handling (numpy >= 2 layout)
     _clip = np._core.umath.clip  # type: ignore[attr-defined]
 except AttributeError:  # pragma: no cover - another numpy layout
@@ -58,13 +63,15 @@ def _diag(v: np.ndarray) -> np.ndarray:
 class _Point:
     """One head evaluated at one point: mean (dm,), var (dm,), Jm = d mean / d a (dm, din),
     J (2 dm, din) = d [mean; lv] / d a before clamping, live (dm,) = lv not clamped, h2 (H,) and
-    M = d h2 / d a (H, din). `live` is computed on first use (only the full gradient reads it)."""
+    M = d h2 / d a (H, din). `live` and `Vm` = diag(var) (dm, dm) are computed on first use (only the full
+    gradient reads `live`; the filter's R and the decoder's Rx read `Vm`, read-only, shared by the calls)."""
 
-    __slots__ = ("mean", "var", "Jm", "J", "_lv", "_live", "h2", "M")
+    __slots__ = ("mean", "var", "Jm", "J", "_lv", "_live", "h2", "M", "_Vm")
 
     def __init__(self, mean, var, Jm, J, lv, h2, M):
         self.mean, self.var, self.Jm, self.J, self._lv, self.h2, self.M = mean, var, Jm, J, lv, h2, M
         self._live = None
+        self._Vm = None
 
     @property
     def live(self) -> np.ndarray:
@@ -74,6 +81,15 @@ class _Point:
             live.setflags(write=False)
             self._live = live
         return self._live
+
+    @property
+    def Vm(self) -> np.ndarray:
+        """_diag(var), once per point (read-only)."""
+        V = self._Vm
+        if V is None:
+            V = self._Vm = _diag(self.var)
+            V.setflags(write=False)
+        return V
 
     @property
     def Jlv(self) -> np.ndarray:
@@ -100,18 +116,36 @@ class _Head:
         self.H = self.W1.shape[0]
         self._memo: dict[bytes, np.ndarray] = {}
         self._points: dict[bytes, _Point] = {}
+        self._by_weights: dict[bytes, dict[bytes, _Point]] = {}
         self._X0 = np.zeros((self.din + self.H, 1 + self.din))
         self._X0[:self.din, 1:] = np.eye(self.din)
+        # views `batch` reads (of arrays written only in place, so they stay current)
+        self._views = (self.W1.T, self.W2.T, self.W3.T, self.K.T, self.W3[:self.dm][None], self.K[None])
         self.refresh()
 
     def refresh(self) -> None:
-        """Rebuild the stacked output weights after K, W3 or b3 changed."""
-        self._points = {}   # points evaluated under the old output weights
+        """Rebuild the stacked output weights after K, W3 or b3 changed. The point memo is the one of these
+        output weights (`_by_weights`, shared with the head's clones: a copy of the model at the same theta,
+        the do-no-harm reference before the first adaptation, meets the same points)."""
         dm, din = self.dm, self.din
         Wa = np.zeros((2 * dm, din + self.H))
         Wa[:dm, :din] = self.K
         Wa[:, din:] = self.W3
         self._Wa = Wa
+        wkey = Wa.tobytes() + self.b3.tobytes()
+        pts = self._by_weights.get(wkey)
+        if pts is None:
+            if len(self._by_weights) > 8:
+                self._by_weights.clear()
+            pts = self._by_weights[wkey] = {}
+        self._points = pts
+
+    def share_memos(self, other: _Head) -> None:
+        """Use other's memos (a head of a clone: the same W1, b1, W2, b2, so the same features at a point, and
+        points keyed by their output weights)."""
+        self._memo = other._memo
+        self._by_weights = other._by_weights
+        self.refresh()
 
     def features(self, a: np.ndarray) -> np.ndarray:
         """X = [[a, I], [h2, M]] (din + H, 1 + din), memoised."""
@@ -119,6 +153,9 @@ class _Head:
         X = self._memo.get(key)
         if X is not None:
             return X
+        return self._features(a, key)
+
+    def _features(self, a: np.ndarray, key: bytes) -> np.ndarray:
         din = self.din
         # the arithmetic of W1 a + b1, relu, W2 h1 + b2, relu, diag(m2) W2 diag(m1) W1 (the same BLAS
         # calls and products: a {0, 1} mask as floats multiplies as the boolean one does), fewer temporaries
@@ -130,8 +167,8 @@ class _Head:
         m2 = (a2 > 0.0).astype(_F64)
         X = self._X0.copy()                     # [[., I], [., .]]
         X[:din, 0] = a
-        np.multiply(a2, m2, out=X[din:, 0])
-        np.multiply(m2[:, None], _dot(self.W2, m1[:, None] * self.W1), out=X[din:, 1:])
+        _mul(a2, m2, out=X[din:, 0])
+        _mul(m2[:, None], _dot(self.W2, m1[:, None] * self.W1), out=X[din:, 1:])
         X.setflags(write=False)
         if len(self._memo) > 256:
             self._memo.clear()
@@ -146,18 +183,21 @@ class _Head:
         if pt is not None:
             return pt
         dm, din = self.dm, self.din
-        X = self.features(a)
-        R = self._Wa @ X
+        X = self._memo.get(key)
+        if X is None:
+            X = self._features(a, key)
+        R = _dot(self._Wa, X)                   # == self._Wa @ X (the same BLAS call, 2-D)
         out = R[:, 0] + self.b3
         lv = out[dm:]
-        var = np.exp(_clip(lv, LV_MIN, LV_MAX))   # == exp(minimum(maximum(lv, LV_MIN), LV_MAX))
+        var = _exp(_clip(lv, LV_MIN, LV_MAX))   # == exp(minimum(maximum(lv, LV_MIN), LV_MAX))
         R.setflags(write=False)
         out.setflags(write=False)
         var.setflags(write=False)
         pt = _Point(out[:dm], var, R[:dm, 1:], R[:, 1:], lv, X[din:, 0], X[din:, 1:])
-        if len(self._points) > 64:
-            self._points = {}
-        self._points[key] = pt
+        pts = self._points
+        if len(pts) > 64:
+            pts.clear()
+        pts[key] = pt
         return pt
 
     def var(self, a: np.ndarray) -> np.ndarray:
@@ -168,25 +208,31 @@ class _Head:
     def batch(self, a: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """a (n, din) -> mean (n, dm), var (n, dm), Jm (n, dm, din)."""
         dm = self.dm
-        # the products of the plain form (in comments), with {0, 1} float masks and in-place sums
-        a1 = a @ self.W1.T                      # a1 = a @ W1.T + b1
+        # the products of the plain form (in comments), with {0, 1} float masks and in-place sums; np.dot is
+        # `@`'s BLAS call on 2-D operands (11760 of 11760 random cases, n = 1..400, these shapes), without
+        # matmul's dispatch; the weights' transposed views are taken once (`_views`: K, W1, W2, W3 are only
+        # ever written in place)
+        W1T, W2T, W3T, KT, W3m, K3 = self._views
+        a1 = _dot(a, W1T)                       # a1 = a @ W1.T + b1
         a1 += self.b1
         m1 = (a1 > 0.0).astype(_F64)
-        a2 = (a1 * m1) @ self.W2.T              # a2 = relu(a1) @ W2.T + b2
+        a2 = _dot(a1 * m1, W2T)                 # a2 = relu(a1) @ W2.T + b2
         a2 += self.b2
         m2 = (a2 > 0.0).astype(_F64)
-        out = (a2 * m2) @ self.W3.T             # out = relu(a2) @ W3.T + b3
+        out = _dot(a2 * m2, W3T)                # out = relu(a2) @ W3.T + b3
         out += self.b3
         # Jm_k = K + W3m diag(m2_k) W2 diag(m1_k) W1, batched over the n points
-        T0 = self.W3[:dm][None] * m2[:, None, :]
+        T0 = W3m * m2[:, None, :]
         # one (n dm, H) @ (H, H) product instead of n stacked (dm, H) ones: the same numbers (OpenBLAS's
         # rows do not depend on their neighbours here: 2160 of 2160 random masks, n = 1..400), 4 -> 1.6 us
-        T = (T0.reshape(-1, self.H) @ self.W2).reshape(T0.shape)
+        T = _dot(T0.reshape(-1, self.H), self.W2).reshape(T0.shape)
         T *= m1[:, None, :]
         J = T @ self.W1
-        J += self.K[None]                       # == K[None] + J (the same sums, one order: commutative)
-        var = np.exp(_clip(out[:, dm:], LV_MIN, LV_MAX))
-        return a @ self.K.T + out[:, :dm], var, J
+        J += K3                                 # == K[None] + J (the same sums, one order: commutative)
+        var = _exp(_clip(out[:, dm:], LV_MIN, LV_MAX))
+        mean = _dot(a, KT)
+        mean += out[:, :dm]                     # == a @ K.T + out[:, :dm]
+        return mean, var, J
 
 
 def _logpdf2(e: np.ndarray, S: np.ndarray) -> tuple[float, np.ndarray, np.ndarray]:
@@ -206,6 +252,7 @@ class DeepModel(LatentModel):
 
     family = "deep"
     adaptive = True
+    fused_predict = True
 
     def __init__(self, params: dict[str, np.ndarray], meta: dict, adapt: str = "skip"):
         if adapt not in ("skip", "head"):
@@ -222,6 +269,7 @@ class DeepModel(LatentModel):
         self.o = _Head(p, "obs")
         self.d = _Head(p, "dec")
         self._qcache: dict[bytes, np.ndarray] = {}
+        self._set_b: bytes | None = None   # theta's bytes as `set_params` last wrote them (get_params' bytes)
         self._R_last: np.ndarray | None = None
         nz, ny, H = self.nz, self.ny, self.hidden
         if adapt == "skip":
@@ -263,8 +311,21 @@ class DeepModel(LatentModel):
     def observation(self, z, t):
         z = np.asarray(z, float)
         r = self.o.point(z)
-        self._R_last = _diag(r.var)
+        self._R_last = r.Vm
         return r.Jm, r.mean - np.dot(r.Jm, z)
+
+    def predict_point(self, z: np.ndarray, u: float) -> tuple:
+        """What `predict` reads of `transition_mean(z, u)`, `process_cov(z, u)`, `observation(zm)` and
+        `obs_cov()`, with the same numbers, in one call: (A, B, zm, qvar, C, d, R), Q = diag(qvar). The offset c
+        of the transition (which the filter does not read when it has the mean) is not formed."""
+        a = self._za(z, u)
+        rf = self.f.point(a)
+        Jf = rf.Jm
+        zm = rf.mean
+        ro = self.o.point(zm)
+        C = ro.Jm
+        R = self._R_last = ro.Vm
+        return Jf[:, :self.nz], Jf[:, self.nz:], zm, rf.var, C, ro.mean - np.dot(C, zm), R
 
     def obs_cov(self):
         """R at the point of the last `observation` call (the EKF always calls them in that order)."""
@@ -275,7 +336,7 @@ class DeepModel(LatentModel):
     def decoder(self, z):
         z = np.asarray(z, float)
         r = self.d.point(z)
-        return r.Jm, r.mean - np.dot(r.Jm, z), _diag(r.var)
+        return r.Jm, r.mean - np.dot(r.Jm, z), r.Vm
 
     def transitions_along(self, zs, us, t):
         n, nz = len(us), self.nz
@@ -285,7 +346,8 @@ class DeepModel(LatentModel):
         mean, var, Jm = self.f.batch(a)
         A = Jm[:, :, :nz]
         B = Jm[:, :, nz:]
-        c = mean - np.einsum("kij,kj->ki", A, a[:, :nz]) - B[:, :, 0] * a[:, nz:]
+        c = mean - _einsum("kij,kj->ki", A, a[:, :nz])
+        c -= B[:, :, 0] * a[:, nz:]             # == mean - einsum(...) - B[:, :, 0] * a[:, nz:]
         # (Q at these points travels as qvar; process_cov's cache is the filter's: its points are transition's,
         # which stores them, and no process_cov call read a plan point's entry, 0 of 2697 on abrupt seed 0)
         if len(self._qcache) > 256:
@@ -295,10 +357,11 @@ class DeepModel(LatentModel):
     def decoders_along(self, zs):
         zs = np.asarray(zs, float)
         mean, var, Jm = self.d.batch(zs)
-        e = mean - np.einsum("kij,kj->ki", Jm, zs)
+        e = mean
+        e -= _einsum("kij,kj->ki", Jm, zs)      # == mean - einsum(...) (mean is batch's own array)
         n, d = var.shape
         Rx = np.zeros((n, d, d))
-        Rx[:, np.arange(d), np.arange(d)] = var     # _diag(var[k]) for every k at once
+        Rx.reshape(n, d * d)[:, ::d + 1] = var  # _diag(var[k]) for every k at once
         return Along(zip(Jm, e, Rx), D=Jm, e=e, rxvar=var)   # items: views Jm[k], e[k], Rx[k]
 
     def initial_belief(self) -> Belief:
@@ -310,10 +373,15 @@ class DeepModel(LatentModel):
         return Belief(z, 0.01 * np.eye(self.nz))
 
     def clone(self) -> DeepModel:
-        return DeepModel(self.params, self.meta, self.adapt)
+        m = DeepModel(self.params, self.meta, self.adapt)
+        for mine, theirs in ((self.f, m.f), (self.o, m.o), (self.d, m.d)):
+            theirs.share_memos(mine)
+        return m
 
     # ---------------------------------------------------------------- adaptation
     def get_params(self) -> np.ndarray:
+        if self._set_b is not None:   # theta as set_params last wrote it (its entries change nowhere else)
+            return _frombuffer(self._set_b).copy()
         f, o, nz, ny = self.f, self.o, self.nz, self.ny
         if self.adapt == "skip":
             return np.concatenate((f.K[:, :nz], f.K[:, nz], o.K), axis=None)   # each flattened, row-major
@@ -325,8 +393,12 @@ class DeepModel(LatentModel):
         theta = np.asarray(theta, float)
         if theta.shape != (self._p,):
             raise ValueError(f"theta must have shape ({self._p},), got {theta.shape}")
-        if theta.tobytes() == self.get_params().tobytes():
+        tb = theta.tobytes()
+        last = self._set_b
+        if tb == (last if last is not None else self.get_params().tobytes()):
+            self._set_b = tb
             return   # the same bits: the heads' point memos stay valid (a step that moved nothing)
+        self._set_b = tb   # what this call writes (theta's entries are only ever written here)
         f, o, nz, ny, H = self.f, self.o, self.nz, self.ny, self.hidden
         if self.adapt == "skip":
             f.K[:, :nz] = theta[:nz * nz].reshape(nz, nz)
@@ -403,9 +475,18 @@ class DeepModel(LatentModel):
         rf = self.f.point(self._za(mu, u))
         zp = rf.mean
         ro = self.o.point(zp)
-        if self.adapt == "skip":
+        nz, ny, p = self.nz, self.ny, self._p
+        if self.adapt == "skip" and nz == 2 and ny == 2:
+            # the loop below for nz = ny = 2 (p = 10), the same entries from one nested list each
+            m0, m1 = mu.tolist()
+            z0, z1 = zp.tolist()
+            u = float(u)
+            dzp = np.array([[m0, m1, 0.0, 0.0, u, 0.0, 0.0, 0.0, 0.0, 0.0],
+                            [0.0, 0.0, m0, m1, 0.0, u, 0.0, 0.0, 0.0, 0.0]])
+            dod = np.array([[0.0, 0.0, 0.0, 0.0, 0.0, 0.0, z0, z1, 0.0, 0.0],
+                            [0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, z0, z1]])
+        elif self.adapt == "skip":
             # the two of `_dtheta`'s four this needs, the same entries (d A and d C are not built)
-            nz, ny, p = self.nz, self.ny, self._p
             dzp = np.zeros((nz, p))
             dod = np.zeros((ny, p))
             for i in range(nz):
