@@ -215,7 +215,7 @@ def test_the_sensor_backoff_reads_the_gain_from_the_jump(seed: int) -> None:
 @pytest.mark.parametrize("change", ["actuator", "dynamics"])
 def test_the_backoff_evidence_is_the_jump(seed: int, change: str) -> None:
     # the same output-space model after the change (an actuator gain) or a dynamics change: no jump, so
-    # what the onset gives a sensor gain is chance (up to 4.4 nats here) against 26-115 nats for the
+    # what the onset gives a sensor gain is chance (up to 7.9 nats here) against 26-83 nats for the
     # sensor gain of the same size on the same noise
     A2 = np.array([[0.9, 0.24], [-0.18, 0.91]])
     args = ACTUATOR_GAIN if change == "actuator" else (A2, B0, C0)
