@@ -10,6 +10,7 @@ import json
 import sys
 
 import numpy as np
+from metrics_diff import diff_dicts, print_worst  # a sibling script (run as python benchmarks/digest_diff.py)
 
 
 def main() -> None:
@@ -29,16 +30,10 @@ def main() -> None:
                 continue
             nd += 1
             du = max(du, float(np.max(np.abs(np.array(a[k]["u"]) - np.array(b[k]["u"])))))
-            for m, v in a[k]["metrics"].items():
-                w = b[k]["metrics"].get(m)
-                if isinstance(v, (int, float)) and isinstance(w, (int, float)) and v is not None:
-                    worst[m] = max(worst.get(m, 0.0), abs(float(w) - float(v)))
-                elif isinstance(v, list) and isinstance(w, list) and len(v) == len(w):
-                    worst[m] = max(worst.get(m, 0.0), float(np.max(np.abs(np.array(w, float) - np.array(v, float)))))
+            for m, d in diff_dicts(a[k]["metrics"], b[k]["metrics"]).items():
+                worst[m] = max(worst.get(m, 0.0), d)
         print(f"{g:24s} runs {len(keys):2d}  differing {nd:2d}  max |du| {du:.3g}")
-    print("largest |change| of each metric over all runs:")
-    for m, v in sorted(worst.items()):
-        print(f"  {m:28s} {v:.3g}")
+    print_worst(worst, "largest |change| of each metric over all runs:")
 
 
 if __name__ == "__main__":

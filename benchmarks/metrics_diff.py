@@ -37,6 +37,13 @@ def diff_dicts(a: dict, b: dict) -> dict[str, float]:
     return out
 
 
+def print_worst(worst: dict[str, float], title: str) -> None:
+    """The largest |change| of each metric, one a line."""
+    print(title)
+    for k, v in sorted(worst.items()):
+        print(f"  {k:28s} {v:.3g}")
+
+
 def walk(a, b, path, rows):
     """Find every dict holding a 'mean' (and maybe 'per_seed') below a and b."""
     if isinstance(a, dict) and isinstance(b, dict):
@@ -130,9 +137,7 @@ def main() -> None:
             for i, big in moved:
                 print("    seed index", i, {k: round(v, 6) for k, v in sorted(big.items(), key=lambda kv: -kv[1])[:6]})
     print(f"{len(rows)} rows, {moved_total} seed-runs moved by more than {args.tol}")
-    print("largest |change| of each mean metric:")
-    for k, v in sorted(worst.items()):
-        print(f"  {k:28s} {v:.3g}")
+    print_worst(worst, "largest |change| of each mean metric:")
 
 
 if __name__ == "__main__":

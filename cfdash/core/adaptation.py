@@ -29,14 +29,11 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from ._fastnp import ul as _ul
 from .models.base import Belief, LatentModel, Predictive, fast_init, inv_sym, kalman_gain
 
 _dot = np.dot
-try:   # LAPACK's gesv without np.linalg.solve's wrapper (8 us -> 1.6 us for these 2..10-square systems)
-    from numpy.linalg import _umath_linalg as _ul
-    _solve1 = _ul.solve1
-except (ImportError, AttributeError):  # pragma: no cover - another numpy layout
-    _solve1 = None  # type: ignore[assignment]
+_solve1 = getattr(_ul, "solve1", None)
 
 
 def _solve(a: np.ndarray, b: np.ndarray) -> np.ndarray:

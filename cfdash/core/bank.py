@@ -74,6 +74,7 @@ from typing import NamedTuple
 
 import numpy as np
 
+from ._fastnp import ul as _ul
 from .models.base import LOG2PI, LatentModel
 
 #: hypothesis -> the model blocks it adapts
@@ -225,12 +226,6 @@ def _w(F: np.ndarray, G: np.ndarray) -> np.ndarray:
     W[:, :2] = F
     W[:, 2] = G
     return W
-
-
-try:   # LAPACK's gesv without np.linalg.solve's wrapper (these systems are 2..4 square)
-    from numpy.linalg import _umath_linalg as _ul
-except ImportError:  # pragma: no cover - another numpy layout
-    _ul = None  # type: ignore[assignment]
 
 
 def _lsq(A: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -640,12 +635,31 @@ class HypothesisBank:
         true 0.80), while the jump at the change pins it (0.797, 0.801, 0.804), with 4-10 nats of
         evidence, under the 8 + 8 a decision for C needs (c_prior, sensor_onset). Meanwhile the filter
         reads the state as g x and the plan rides the bound with the true state at x_max / g: the
-        controller backs the bound off by (1 - g) x_max on the rows the family scales (`Controller.step`,
-        relative to the sensor the model has adapted to by then) until the bank closes."""
+        controller backs the bound off on the rows the family scales (`backoff_fractions`) until the bank
+        closes."""
         if not self.open or not self._backoff or self.cfg.backoff_evidence <= 0:
             return []
         return [(f, g) for f, (g, ev) in self._backoff.items()
                 if g is not None and ev >= self.cfg.backoff_evidence and 0.0 < g < 1.0]
+
+    def backoff_fractions(self, model: LatentModel) -> np.ndarray | None:
+        """Per output row i, the fraction 1 - g / g_now,i of its bound to back off for the gains of
+        `sensor_backoff`, where g_now,i is the diagonal of C_now C_event^-1 (what the model's sensor C_now has
+        moved that row by since the event: the margin is gone once the model has taken the gain on); None when
+        there is nothing to back off for. Only the diagonal: the full map C_now^-1 D C_event also moves the
+        cross terms, and weighed by the other state's bound (3 on x1 in the x2-bound cases) they closed the x2
+        band (tuning/sensor-channel2-050-x2-bound-100: harm 1.20 -> 18.9, the loop locked up)."""
+        bo = self.sensor_backoff()
+        if not bo:
+            return None
+        C_now = model.structural_matrices()[2]                     # only when there is a gain to weigh
+        rel = np.diag(np.linalg.solve(self._C0.T, C_now.T).T)      # C_now C_event^-1
+        frac = np.zeros(len(rel))
+        for fam, g in bo:
+            for i in GAIN_ROWS[fam]:
+                if rel[i] > 0 and g < rel[i]:
+                    frac[i] = max(frac[i], 1.0 - g / rel[i])
+        return frac if frac.any() else None
 
     def _gain_batch(self, pairs: list[tuple[str, bool]], Sxx: np.ndarray, Sx1: np.ndarray) -> _GainBatch:
         """The one-number sub-families `pairs` (a uniform or one channel's gain, with G = C B0 or G free)

@@ -24,17 +24,11 @@ import numpy as np
 import osqp
 import scipy.sparse as sp
 
+from ._fastnp import clip as _clip
+from ._fastnp import einsum as _einsum
 from .models.base import fast_init
 
 INF = 1e30
-try:   # the ufunc np.clip calls, without its Python-level argument handling (numpy >= 2 layout)
-    _clip = np._core.umath.clip  # type: ignore[attr-defined]
-except AttributeError:  # pragma: no cover - another numpy layout
-    _clip = np.clip
-try:   # np.einsum without optimize calls this (numpy >= 2 layout): the same function, less argument handling
-    from numpy._core._multiarray_umath import c_einsum as _einsum
-except ImportError:  # pragma: no cover - another numpy layout
-    _einsum = np.einsum
 _take = np.take
 _OK = (osqp.SolverStatus.OSQP_SOLVED, osqp.SolverStatus.OSQP_SOLVED_INACCURATE)
 _ALGEBRA: list[dict] = []

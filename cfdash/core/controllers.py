@@ -339,28 +339,16 @@ class Controller:
 
     def _sensor_backoff(self, beta: np.ndarray) -> np.ndarray:
         """The bound's margin for a sensor gain that the onset supports and the model has not (yet) taken
-        on (`HypothesisBank.sensor_backoff`): where the family scales output row i by g since the event and
-        the model's sensor has moved that row by g_now (the diagonal of C_now C_event^-1), the estimate of
-        x_i reads g / g_now times the true one, so the box holds the true state while |x_hat_i| <= x_max_i
-        - (1 - g / g_now) x_max_i. Whatever the bank's winner: before a decision the data cannot tell this
-        sensor gain from an actuator gain, and after a C decision the C block moves at the rate limit.
-        Only the diagonal: the full map C_now^-1 D C_event also moves the cross terms, and weighed by the
-        other state's bound (3 on x1 in the x2-bound cases) they closed the x2 band
-        (tuning/sensor-channel2-050-x2-bound-100: harm 1.20 -> 18.9, the loop locked up). Measured in
-        docs/reorganisation.md ("The sensor back-off")."""
+        on (`HypothesisBank.backoff_fractions`): where the estimate of x_i reads g / g_now times the true one,
+        the box holds the true state while |x_hat_i| <= x_max_i - (1 - g / g_now) x_max_i. Whatever the
+        bank's winner: before a decision the data cannot tell this sensor gain from an actuator gain, and
+        after a C decision the C block moves at the rate limit. Measured in docs/reorganisation.md ("The
+        sensor back-off")."""
         assert self.bank is not None and self.spec.tighten is not None
-        bo = self.bank.sensor_backoff()
-        if not bo:
+        frac = self.bank.backoff_fractions(self.model)
+        if frac is None:
             return beta
-        rel = np.diag(np.linalg.solve(self.bank._C0.T, self.model.structural_matrices()[2].T).T)   # C_now C_ev^-1
-        marg = np.zeros(len(self.x_max))
-        for fam, g in bo:
-            for i in GAIN_ROWS[fam]:
-                if rel[i] > 0 and g < rel[i]:
-                    marg[i] = max(marg[i], (1.0 - g / rel[i]) * self.x_max[i])
-        if not marg.any():
-            return beta
-        return np.minimum(beta + marg, self.spec.tighten.cap * self.x_max)
+        return np.minimum(beta + frac * self.x_max, self.spec.tighten.cap * self.x_max)
 
     def _recover(self, b: Belief, ref: np.ndarray) -> tuple[QPResult, np.ndarray]:
         """The way out of an input lock-up (state outside the box, |u| at its bound for `lockup_steps`

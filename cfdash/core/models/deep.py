@@ -35,19 +35,13 @@ import math
 
 import numpy as np
 
+from .._fastnp import clip as _clip
+from .._fastnp import einsum as _einsum
 from .base import LOG2PI, Along, Belief, GradInfo, LatentModel, gauss_logpdf
 
 _dot = np.dot   # == `@` on 1-D/2-D operands (the same BLAS call)
 _F64 = np.float64
 _mul, _exp, _frombuffer = np.multiply, np.exp, np.frombuffer
-try:   # np.einsum without optimize calls this (numpy >= 2 layout): the same function, less argument handling
-    from numpy._core._multiarray_umath import c_einsum as _einsum
-except ImportError:  # pragma: no cover - another numpy layout
-    _einsum = np.einsum
-try:   # the ufunc np.clip calls, without its Python-level argument handling (numpy >= 2 layout)
-    _clip = np._core.umath.clip  # type: ignore[attr-defined]
-except AttributeError:  # pragma: no cover - another numpy layout
-    _clip = np.clip
 LV_MIN = math.log(1e-7)
 LV_MAX = math.log(1.0)
 
