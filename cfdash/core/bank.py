@@ -77,6 +77,11 @@ import numpy as np
 from ._fastnp import ul as _ul
 from .models.base import LOG2PI, LatentModel
 
+#: what a (re)start replaces: the window and what it was fitted against (a shelved window keeps these)
+_WINDOW_STATE = ("_A0", "_B0", "_C0", "_A0C0i", "_rho0", "anchor", "_buf", "_M", "_slides", "_last_y", "_pre", "_q",
+                 "_c_est", "_theta", "_family_scores", "_jump_g", "_backoff", "sensor_family", "_scores",
+                 "_scores0", "_k", "_job", "_post")
+
 #: hypothesis -> the model blocks it adapts
 HYPOTHESIS_BLOCKS: dict[str, tuple[str, ...]] = {
     "none": (), "gain": (), "B": ("B",), "A": ("A",), "C": ("C",), "A+B": ("A", "B"), "B+C": ("B", "C"),
@@ -110,6 +115,8 @@ class HypothesisConfig:
     warm_iters: int = 1           # ... and at each later refit (warm-started from the last one)
     onset_steps: int = 8          # samples before the event kept for the change point (0: no onset term)
     backoff_evidence: float = 3.0  # nats the onset must add to a sensor gain (`sensor_backoff`; 0: off)
+    restart_held: bool = True     # a new event after a decision has held restarts the window (`holding`) ...
+    shelf_steps: int = 40         # ... on trial: the old window comes back if no switch came in this many steps
     # the sub-families of the sensor hypothesis: a general C, a uniform gain, one channel's gain
     sensor_families: tuple[str, ...] = ("full", "uniform", "channel1", "channel2")
 
@@ -291,6 +298,8 @@ class HypothesisBank:
         # a refit in progress: its parts and the window size it was taken at (`_fit_parts`)
         self._job: tuple[Generator[None, None, dict[str, float]], int] | None = None
         self._k = 0
+        # a restart on trial (`start`): (its step, the winner then, the old window's state)
+        self._shelf: tuple[int, str, dict] | None = None
         # a working decision holds (`decide`): the last step the controller was surprised (none yet: later
         # than any step, so no hold)
         self._surprised_at = 10**9
@@ -311,6 +320,7 @@ class HypothesisBank:
 
     def reset(self) -> None:
         """Close and forget: the controller returned to its starting model."""
+        self._shelf = None
         self.open = False
         self.winner = "none"
         self._clear()
@@ -357,8 +367,23 @@ class HypothesisBank:
         dA = np.linalg.inv(self._C0) @ F @ self._C0 - self._A0
         return dA if r_now > _spectral_radius(self._A0 + dA) + slack else None
 
-    def start(self, model: LatentModel, y_prev: np.ndarray | None, t: int) -> None:
-        """Open (or restart) on a surprise event, against the model as it stands now."""
+    @property
+    def holding(self) -> bool:
+        """Open, with a decision that adapts blocks and has predicted without surprise for more than
+        `min_steps` steps since (as of the last sample): the decision holds (`decide`)."""
+        return self.cfg.restart_held and self.open and self._hold
+
+    def start(self, model: LatentModel, y_prev: np.ndarray | None, t: int, trial: bool = False) -> None:
+        """Open (or restart) on a surprise event, against the model as it stands now. `trial` (a restart
+        while a decision holds): the old window is shelved, kept up to date, and comes back if the new one
+        has not switched the winner within `shelf_steps` steps (`_shelve_push`)."""
+        self._shelf = None
+        if trial and self.open:
+            old = {k: getattr(self, k) for k in _WINDOW_STATE}
+            old["_job"] = None
+            old["_buf"] = deque(self._buf)
+            old["_M"] = self._M.copy()
+            self._shelf = (t, self.winner, old)
         A, B, C = model.structural_matrices()
         self._A0, self._B0, self._C0 = A.copy(), B[:, 0].copy(), C.copy()
         self._A0C0i = self._A0 @ np.linalg.inv(self._C0)     # the transition map's F part (`_wt`)
@@ -386,6 +411,39 @@ class HypothesisBank:
         self._buf = deque()
         self._M = np.zeros((5, 5))
         self._slides = 0
+
+    def _shelve_push(self, y: np.ndarray, u_prev: float, t: int) -> bool:
+        """The shelved window takes the sample too; it comes back once the trial window has had
+        `shelf_steps` steps without switching the winner (True: it is back, with this sample), and is
+        dropped when the trial window switches."""
+        assert self._shelf is not None
+        t0, winner0, old = self._shelf
+        if self.winner != winner0:
+            self._shelf = None
+            return False
+        ly = old["_last_y"]
+        if ly is not None:
+            w = np.empty(5)
+            w[:2] = ly
+            w[2] = u_prev
+            w[3:] = y
+            old["_buf"].append(w)
+            old["_M"] += np.outer(w, w)
+            if len(old["_buf"]) > self.cfg.max_samples:
+                o = old["_buf"].popleft()
+                old["_M"] -= np.outer(o, o)
+            old["_k"] += 1
+        old["_last_y"] = y.copy()
+        if t - t0 >= self.cfg.shelf_steps:
+            for k, v in old.items():
+                setattr(self, k, v)
+            self._shelf = None
+            if len(self._buf) >= self.cfg.max_samples:   # rebuilt at once so rounding cannot accumulate
+                W = np.array(self._buf)
+                self._M = W.T @ W
+                self._slides = 0
+            return True
+        return False
 
     def _push(self, y0: np.ndarray, u: float, y1: np.ndarray) -> bool:
         """Add a sample to the window (False: it was the event's own, kept for the onset)."""
@@ -441,9 +499,11 @@ class HypothesisBank:
             return self.winner
         if t - t_event > self.cfg.window:
             self.open = False
+            self._shelf = None
             self._clear()
             return self.winner
-        if self._last_y is not None and self._push(self._last_y, u_prev, y):
+        back = self._shelf is not None and self._shelve_push(y, u_prev, t)
+        if not back and self._last_y is not None and self._push(self._last_y, u_prev, y):
             self._k += 1            # samples into the window (the refit schedule)
         self._last_y = y.copy()
         n = len(self._buf)
@@ -475,9 +535,12 @@ class HypothesisBank:
         if sc0 is not None and not self._sensor_carried(sc, sc0):
             sc = {k: v for k, v in sc.items() if k == current or "C" not in HYPOTHESIS_BLOCKS[k]}
         best = max(sc, key=lambda k: sc[k])
-        cur = current if current in sc else "none"
+        # in a window on trial (`start`) the model as it stands, the current decision's blocks adapted, is
+        # the window's "none": a switch must beat that, and only a hypothesis that adapts blocks is one
+        trial = self._shelf is not None
+        cur = "none" if trial or current not in sc else current
         need = 1.0 if n >= self.cfg.min_steps else 4.0
-        if best == cur or sc[best] <= sc[cur] + need * self.cfg.margin:
+        if best == cur or sc[best] <= sc[cur] + need * self.cfg.margin or (trial and not HYPOTHESIS_BLOCKS[best]):
             return current
         # a decision that adapts blocks holds once the model it made has predicted without surprise for
         # `min_steps` steps: after the change, hypotheses equivalent in output space (an eigenvalue-keeping

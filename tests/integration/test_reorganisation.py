@@ -138,3 +138,26 @@ def test_b_plus_c_adapts_the_sensor_only_within_its_one_number_family():
     assert checked > 100
     # by t = 400 the unrestricted gradient had C at [[1.78, 0.23], [-0.53, 1.30]]
     assert np.abs(C400 - np.diag([1.0, 0.5])).max() < 0.4, C400
+
+
+@pytest.mark.slow
+def test_a_new_shift_after_a_held_decision_is_diagnosed_against_the_model_as_it_stands(variants):
+    """tuning/seq-routing-then-coupling-120: B's routing changes at t = 300, A's coupling at t = 420, while
+    the bank is still open from the first. Without the restart the second shift is scored in a window
+    that mixes in the samples B was decided on (and against the model before B adapted): it is taken
+    for C, then B+C, and x1 drifts (post RMSE ~0.15). With it the bank starts afresh on the first event
+    after B's decision has held and decides A within ~40 steps."""
+    sc = load_scenario_file(str(SUITE / "seq-routing-then-coupling-120.json"))
+    base = registry.get_controller("cf")
+    off = _variant(variants, "cf-no-restart", hypotheses=replace(base.hypotheses, restart_held=False))
+    for name, want in (("cf", True), (off, False)):
+        for seed in (0, 1):
+            changes: list[tuple[int, str | None]] = []
+            sink = lambda r, c=changes: c.append((r.t, r.hypothesis)) if not c or c[-1][1] != r.hypothesis else None  # noqa: E731
+            res = registry.run_closed_loop(sc, name, seed=seed, sinks=[sink])
+            first = dict((h, t) for t, h in reversed(changes))
+            assert "B" in first and 300 < first["B"] < 360, (name, seed, changes)
+            got_a = "A" in first and 420 < first["A"] < 480
+            assert got_a == want, (name, seed, changes)
+            x1 = res.metrics["rmse_x1_post"]
+            assert (x1 < 0.08) == want, (name, seed, x1)

@@ -145,3 +145,51 @@ def test_posterior_is_the_normalised_bic_weight_and_the_bank_closes():
     assert not bank.open
     assert bank.posterior() == {bank.winner: 1.0}
     assert bank.target() is None
+
+
+def _held_bank(seed):
+    """A bank that decided A on a dynamics change and has predicted without surprise since (it holds)."""
+    F2 = C0 @ np.array(A2) @ np.linalg.inv(C0)
+    G0 = C0 @ B[:, 0]
+    y, u = _data(F2, G0, 400, seed)
+    bank = HypothesisBank(HypothesisConfig())
+    bank.start(_model(), y[0], 0)
+    for t in range(1, 151):
+        bank.observe(y[t], u[t - 1], t, 0, surprised=t < 100)
+    assert bank.winner == "A" and bank.holding
+    return bank, y, u
+
+
+def test_a_trial_restart_that_switches_nothing_brings_the_old_window_back():
+    """A new event while a decision holds restarts the window on trial: the old window is shelved and kept
+    up to date, and comes back `shelf_steps` steps later if the new window has not switched the winner."""
+    bank, y, u = _held_bank(0)
+    anchor, n_old = bank.anchor, len(bank._buf)
+    adapted = LinearModel(np.array(A2), B, C0, 1e-4 * np.eye(2), 1e-4 * np.eye(2))
+    bank.start(adapted, y[150], 150, trial=True)
+    assert bank.anchor is not anchor and len(bank._buf) == 0      # a fresh window against the model now
+    k = bank.cfg.shelf_steps
+    for t in range(151, 151 + k):
+        bank.observe(y[t], u[t - 1], t, 150)
+    assert bank.winner == "A"
+    assert bank.anchor is anchor                                    # the old window is back ...
+    assert len(bank._buf) == n_old + k                              # ... with every sample since
+    W = np.array(bank._buf)
+    np.testing.assert_allclose(bank._M, W.T @ W, rtol=1e-10, atol=1e-12)
+    np.testing.assert_allclose(W[-1, 3:], y[150 + k])
+
+
+def test_a_trial_restart_that_finds_a_new_change_keeps_the_new_window():
+    """The same, but the actuator's routing changes at the event: the new window, fitted against the
+    model as it stands (A already adapted), switches, and the shelved window is dropped."""
+    bank, y, u = _held_bank(1)
+    adapted = LinearModel(np.array(A2), B, C0, 1e-4 * np.eye(2), 1e-4 * np.eye(2))
+    F2 = C0 @ np.array(A2) @ np.linalg.inv(C0)
+    y2, u2 = _data(F2, C0 @ np.array([0.10, 0.02]), 120, 5)
+    y2[0] = y[150]
+    bank.start(adapted, y2[0], 150, trial=True)
+    anchor = bank.anchor
+    for i in range(1, 120):
+        bank.observe(y2[i], u2[i - 1], 150 + i, 150)
+    assert bank.winner in ("B", "C")       # B is nested in C in output space (a C that commutes with A)
+    assert bank.anchor is anchor and bank._shelf is None
