@@ -286,6 +286,7 @@ class HypothesisBank:
         self._M = np.zeros((5, 5))               # sum of w w^T over the window
         self._slides = 0                         # samples dropped since M was last rebuilt from _buf
         self._post: tuple[dict[str, float], dict[str, float]] | None = None   # (scores, their posterior)
+        self._post_trial: tuple[bool, str] = (False, "none")   # (on trial, winner) the posterior was named for
         self._last_y: np.ndarray | None = None
         self._c_est: np.ndarray | None = None
         self._theta: dict[str, np.ndarray] = {}        # each sensor sub-family's last fit (warm start)
@@ -994,13 +995,21 @@ class HypothesisBank:
 
     def posterior(self) -> dict[str, float]:
         """P(hypothesis | window) from the scores (the BIC approximation of the evidence times the
-        prior): sums to 1. Before a fit or while closed: all mass on the current winner."""
+        prior): sums to 1. Before a fit or while closed: all mass on the current winner. In a window on
+        trial (`start`) its "none" is the model as it stands, the decision it keeps: that mass is reported
+        under the decision's name (a rival of the same name there is a further change of those blocks)."""
         sc = self._scores
         if not self.open or not sc:
             return {self.winner: 1.0}
-        if self._post is None or self._post[0] is not sc:   # the scores change only at a refit
+        trial = self._shelf is not None and self.winner != "none"
+        if self._post is None or self._post[0] is not sc or self._post_trial != (trial, self.winner):
+            # the scores change only at a refit (and the naming with the trial and the winner)
+            self._post_trial = (trial, self.winner)
             m = max(sc.values())
             w = {k: float(np.exp(v - m)) for k, v in sc.items()}
             tot = sum(w.values())
-            self._post = (sc, {k: v / tot for k, v in w.items()})
+            post = {k: v / tot for k, v in w.items()}
+            if trial and "none" in post:
+                post[self.winner] = post.get(self.winner, 0.0) + post.pop("none")
+            self._post = (sc, post)
         return dict(self._post[1])

@@ -171,6 +171,10 @@ def test_a_trial_restart_that_switches_nothing_brings_the_old_window_back():
     k = bank.cfg.shelf_steps
     for t in range(151, 151 + k):
         bank.observe(y[t], u[t - 1], t, 150)
+        if t == 150 + k - 1:     # the last step on trial: the kept decision carries the trial window's none
+            post = bank.posterior()
+            assert "none" not in post and max(post, key=post.get) == "A", post
+            assert sum(post.values()) == pytest.approx(1.0, abs=1e-12)
     assert bank.winner == "A"
     assert bank.anchor is anchor                                    # the old window is back ...
     assert len(bank._buf) == n_old + k                              # ... with every sample since
