@@ -9,6 +9,7 @@ its pid (SIGTERM: it takes down the processes it started), never with a broad `r
 from __future__ import annotations
 
 import os
+import secrets
 import shutil
 import signal
 import socket
@@ -43,6 +44,11 @@ def cluster():
     temp = tempfile.mkdtemp(prefix="rt", dir="/tmp")  # short: Ray's socket paths live under it
     port = _free_port()
     log = open(os.path.join(temp, "head.log"), "w")
+    # token authentication, as Ray >= 2.61 requires of every cluster (and 2.52-2.60 accept): one token for
+    # the head, this process and the commands it runs (older Rays ignore both variables)
+    mp = pytest.MonkeyPatch()
+    mp.setenv("RAY_AUTH_MODE", "token")
+    mp.setenv("RAY_AUTH_TOKEN", secrets.token_hex(32))
     env = {k: v for k, v in os.environ.items() if k != "RAY_ADDRESS"}
     head = subprocess.Popen([str(Path(sys.executable).parent / "ray"), "start", "--head", "--node-ip-address",
                              "127.0.0.1", "--port", str(port), "--num-cpus", "2", "--include-dashboard", "false",
@@ -67,6 +73,7 @@ def cluster():
                 p.kill()
         log.close()
         shutil.rmtree(temp, ignore_errors=True)
+        mp.undo()
 
 
 def _env(address: str | None) -> dict:
