@@ -9,7 +9,6 @@ its pid (SIGTERM: it takes down the processes it started), never with a broad `r
 from __future__ import annotations
 
 import os
-import secrets
 import shutil
 import signal
 import socket
@@ -33,6 +32,10 @@ HERE = Path(__file__).parent
 TIMING = ("step_us_median", "step_us_p99", "wall_s")
 
 
+def _ray_version() -> tuple[int, ...]:
+    return tuple(int(p) for p in ray.__version__.split(".")[:2] if p.isdigit())
+
+
 def _free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
@@ -44,11 +47,17 @@ def cluster():
     temp = tempfile.mkdtemp(prefix="rt", dir="/tmp")  # short: Ray's socket paths live under it
     port = _free_port()
     log = open(os.path.join(temp, "head.log"), "w")
-    # token authentication, as Ray >= 2.61 requires of every cluster (and 2.52-2.60 accept): one token for
-    # the head, this process and the commands it runs (older Rays ignore both variables)
+    # token authentication, as Ray >= 2.61 requires of every cluster (and 2.52-2.60 accept; older Rays ignore
+    # the variable): the head, this process and the commands it runs read Ray's default token file, the one
+    # a local `ray.init()` uses too (a Ray process keeps the token it first read, so a second token for the
+    # cluster would fail the local Ray of a later test in this process); made here if there is none yet
     mp = pytest.MonkeyPatch()
     mp.setenv("RAY_AUTH_MODE", "token")
-    mp.setenv("RAY_AUTH_TOKEN", secrets.token_hex(32))
+    mp.delenv("RAY_AUTH_TOKEN", raising=False)
+    mp.delenv("RAY_AUTH_TOKEN_PATH", raising=False)
+    if _ray_version() >= (2, 52) and not (Path.home() / ".ray" / "auth_token").exists():
+        subprocess.run([str(Path(sys.executable).parent / "ray"), "get-auth-token", "--generate"], check=True,
+                       capture_output=True, timeout=60)
     env = {k: v for k, v in os.environ.items() if k != "RAY_ADDRESS"}
     head = subprocess.Popen([str(Path(sys.executable).parent / "ray"), "start", "--head", "--node-ip-address",
                              "127.0.0.1", "--port", str(port), "--num-cpus", "2", "--include-dashboard", "false",
