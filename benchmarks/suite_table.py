@@ -14,23 +14,17 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 from typing import Any
+
+from cfdash.experiments.suite import harm_of
 
 
 def oracle_harm(case: dict) -> float | None:
-    """max(oracle / nominal rmse_x1_post, oracle / nominal cost_post), as `harm` is for cf."""
+    """The oracle's own harm: `harm_of` (SPEC section 8) with the oracle in cf's place."""
     m = case["metrics"]
-    o, n = m.get("oracle"), m.get("nominal")
-    if not o or not n:
+    if not m.get("oracle") or not m.get("nominal"):
         return None
-    r = []
-    for k in ("rmse_x1_post", "cost_post"):
-        a, b = o.get(k), n.get(k)
-        if a is None or b is None or not (math.isfinite(a) and math.isfinite(b)) or b <= 0:
-            return None
-        r.append(a / b)
-    return max(r)
+    return harm_of(m["oracle"], m["nominal"])
 
 
 def part_row(name: str, cases: dict[str, dict], summary: dict, closure_min: float) -> str:

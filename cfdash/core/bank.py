@@ -82,6 +82,31 @@ _WINDOW_STATE = ("_A0", "_B0", "_C0", "_A0C0i", "_rho0", "anchor", "_buf", "_M",
                  "_c_est", "_theta", "_family_scores", "_jump_g", "_backoff", "sensor_family", "_scores",
                  "_scores0", "_k", "_job", "_post")
 
+def _sample(y0: np.ndarray, u: float, y1: np.ndarray) -> np.ndarray:
+    """One window sample w = (y0, u, y1)."""
+    w = np.empty(5)
+    w[:2] = y0
+    w[2] = u
+    w[3:] = y1
+    return w
+
+
+def _slide_in(buf: deque, M: np.ndarray, slides: int, w: np.ndarray, max_samples: int) -> tuple[np.ndarray, int]:
+    """Append w to a window (its samples `buf`, M = sum w w^T in place) and drop the oldest beyond
+    `max_samples`; M is rebuilt from the samples every `max_samples` slides so rounding cannot accumulate.
+    Returns (M, slides), M a new array when rebuilt."""
+    buf.append(w)
+    M += np.outer(w, w)
+    if len(buf) > max_samples:
+        old = buf.popleft()
+        slides += 1
+        if slides >= max_samples:
+            W = np.array(buf)
+            return W.T @ W, 0
+        M -= np.outer(old, old)
+    return M, slides
+
+
 #: hypothesis -> the model blocks it adapts
 HYPOTHESIS_BLOCKS: dict[str, tuple[str, ...]] = {
     "none": (), "gain": (), "B": ("B",), "A": ("A",), "C": ("C",), "A+B": ("A", "B"), "B+C": ("B", "C"),
@@ -424,48 +449,24 @@ class HypothesisBank:
             return False
         ly = old["_last_y"]
         if ly is not None:
-            w = np.empty(5)
-            w[:2] = ly
-            w[2] = u_prev
-            w[3:] = y
-            old["_buf"].append(w)
-            old["_M"] += np.outer(w, w)
-            if len(old["_buf"]) > self.cfg.max_samples:
-                o = old["_buf"].popleft()
-                old["_M"] -= np.outer(o, o)
+            old["_M"], old["_slides"] = _slide_in(old["_buf"], old["_M"], old["_slides"], _sample(ly, u_prev, y),
+                                                  self.cfg.max_samples)
             old["_k"] += 1
         old["_last_y"] = y.copy()
         if t - t0 >= self.cfg.shelf_steps:
             for k, v in old.items():
                 setattr(self, k, v)
             self._shelf = None
-            if len(self._buf) >= self.cfg.max_samples:   # rebuilt at once so rounding cannot accumulate
-                W = np.array(self._buf)
-                self._M = W.T @ W
-                self._slides = 0
             return True
         return False
 
     def _push(self, y0: np.ndarray, u: float, y1: np.ndarray) -> bool:
         """Add a sample to the window (False: it was the event's own, kept for the onset)."""
-        w = np.empty(5)
-        w[:2] = y0
-        w[2] = u
-        w[3:] = y1
+        w = _sample(y0, u, y1)
         if self._q is None and len(self._pre):
             self._q = w     # the event's own sample: it may straddle the change, so it is scored apart
             return False
-        self._buf.append(w)
-        self._M += np.outer(w, w)
-        if len(self._buf) > self.cfg.max_samples:
-            old = self._buf.popleft()
-            self._slides += 1
-            if self._slides >= self.cfg.max_samples:
-                W = np.array(self._buf)
-                self._M = W.T @ W
-                self._slides = 0
-            else:
-                self._M -= np.outer(old, old)
+        self._M, self._slides = _slide_in(self._buf, self._M, self._slides, w, self.cfg.max_samples)
         return True
 
     def window(self) -> WindowStats:
@@ -477,11 +478,7 @@ class HypothesisBank:
         if self.cfg.onset_steps:
             seen = self._seen
             if seen is not None and seen[0] == t - 1:
-                w = np.empty(5)
-                w[:2] = seen[1]
-                w[2] = u_prev
-                w[3:] = y
-                self._recent.append(w)
+                self._recent.append(_sample(seen[1], u_prev, y))
             elif seen is not None:
                 self._recent.clear()
             self._seen = (t, y.copy())

@@ -285,9 +285,10 @@ class Controller:
             # event after a decision has held (`HypothesisBank.holding`): a new shift is diagnosed
             # against the model as it stands then, not in a window that mixes in the samples the
             # decision was made on (docs/reorganisation.md, "A new event after a decision")
-            if not bank.open or bank.holding or (s.centred > bank.cfg.restart_surprise and s.centred > 5.0 * s_prev
-                                                 and t - bank.opened_at[-1] > bank.cfg.early_steps):
-                bank.start(self.model, self.y_prev, t, trial=bank.holding)
+            held = bank.holding
+            if not bank.open or held or (s.centred > bank.cfg.restart_surprise and s.centred > 5.0 * s_prev
+                                         and t - bank.opened_at[-1] > bank.cfg.early_steps):
+                bank.start(self.model, self.y_prev, t, trial=held)
         before = self.hypothesis
         self.hypothesis = bank.observe(y, self.u_prev, t, self.t_event,
                                       s.smoothed > self.adapt_cfg.event_threshold)

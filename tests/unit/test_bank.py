@@ -197,3 +197,15 @@ def test_a_trial_restart_that_finds_a_new_change_keeps_the_new_window():
         bank.observe(y2[i], u2[i - 1], 150 + i, 150)
     assert bank.winner in ("B", "C")       # B is nested in C in output space (a C that commutes with A)
     assert bank.anchor is anchor and bank._shelf is None
+
+
+def test_a_shelved_window_holds_everything_a_restart_replaces():
+    """`start` rebinds the window's state; a trial restart shelves exactly that (`_WINDOW_STATE`), so every
+    attribute a restart replaces must be listed there (or be the bank's own bookkeeping)."""
+    from cfdash.core.bank import _WINDOW_STATE
+
+    bank, y, _ = _held_bank(2)
+    before = dict(vars(bank))
+    bank.start(_model(), y[150], 150, trial=True)
+    rebound = {k for k, v in vars(bank).items() if k not in before or before[k] is not v}
+    assert rebound - set(_WINDOW_STATE) <= {"_shelf", "opened_at", "open", "winner"}, rebound - set(_WINDOW_STATE)
