@@ -142,6 +142,7 @@ class HypothesisConfig:
     backoff_evidence: float = 3.0  # nats the onset must add to a sensor gain (`sensor_backoff`; 0: off)
     restart_held: bool = True     # a new event after a decision has held restarts the window (`holding`) ...
     shelf_steps: int = 40         # ... on trial: the old window comes back if no switch came in this many steps
+    hedge_nats: float = 3.0       # a one-channel gain loss this close to the best explanation is hedged (`hedge`; <0: off)
     # the sub-families of the sensor hypothesis: a general C, a uniform gain, one channel's gain
     sensor_families: tuple[str, ...] = ("full", "uniform", "channel1", "channel2")
 
@@ -321,6 +322,9 @@ class HypothesisBank:
         # latest fit (`sensor_backoff`)
         self._jump_g: dict[tuple[str, bool], float | None] = {}
         self._backoff: dict[str, tuple[float | None, float]] = {}
+        # the one-channel gain losses the data could not rule out (`hedge`): output row -> (g, the sensor
+        # C0 of the window that fitted g); kept across windows and after the bank closes
+        self._hedge: dict[int, tuple[float, np.ndarray]] = {}
         # a refit in progress: its parts and the window size it was taken at (`_fit_parts`)
         self._job: tuple[Generator[None, None, dict[str, float]], int] | None = None
         self._k = 0
@@ -681,7 +685,44 @@ class HypothesisBank:
             lead = out[r] - out0[r]
             self._backoff = {f: (self._jump_g.get((f, False)), fam_sc[(f, False)] - fam_sc0[(f, False)] - lead)
                              for f in GAIN_ROWS if (f, False) in fam_sc}
+        if self.cfg.hedge_nats >= 0 and fam_sc:
+            self._set_hedge(out, fam_sc)
         return out
+
+    def _set_hedge(self, out: dict[str, float], fam_sc: dict[tuple[str, bool], float]) -> None:
+        """Where the best sensor-keeping hypothesis changes A, record each one-channel gain loss (channel1,
+        channel2 with g < 1) whose own score, without the sensor prior, is within `hedge_nats` of it and
+        ahead of `none` by the margin (`hedge`)."""
+        rest = {k: v for k, v in out.items() if "C" not in HYPOTHESIS_BLOCKS[k]}
+        top = max(rest, key=lambda k: rest[k])
+        if "A" not in HYPOTHESIS_BLOCKS[top]:     # the rival explanation is a dynamics change (F moves)
+            return
+        best, none = rest[top], out["none"]
+        for fam in ("channel1", "channel2"):
+            s, th = fam_sc.get((fam, False)), self._theta.get(fam)
+            if s is None or th is None:
+                continue
+            g = float(th[0])
+            if 0.0 < g < 1.0 and s >= best - self.cfg.hedge_nats and s >= none + self.cfg.margin:
+                self._hedge[GAIN_ROWS[fam][0]] = (g, self._C0.copy())
+
+    def hedge(self) -> list[tuple[int, float, np.ndarray]]:
+        """The one-channel sensor gain losses that the data could not rule out: [(output row i, g, C_ref)],
+        row i reading g times what it read through C_ref (the sensor of the window that fitted g).
+
+        A gain g on one channel, C = D C0 with D = diag(g, 1) or diag(1, g), moves the output-space
+        transition to D F0 D^-1 and the input map to D G0. An A change by the similarity D (the same
+        eigenvalues) gives the same F and keeps G0; in closed loop, on this plant, G is not identified well
+        enough to tell them apart (the window's least-squares G reads 1.5-3 x the model's G0 on its first
+        entry with no shift at all: the loop's feedback and the plant's tanh bend), and a change at a zero
+        crossing of that channel leaves no jump for the onset to see. The window's F pins g (tuning
+        sensor-channel1-060-early: g = 0.60-0.61 from 45 samples on, for a true 0.60), so the question left
+        is only which of the two it is. The bank's decision keeps the model's scale (A: the do-no-harm
+        direction, `c_prior`), but the true state may then be 1 / g times the estimate, so the controller
+        backs the bound of that row off by 1 - g (`backoff_fractions`), while the model has not taken the
+        gain on, for as long as the ambiguity stands: the hedge stays after the bank closes, since no later
+        data tell the two apart either. The hedge is the row's latest such fit."""
+        return [(i, g, C) for i, (g, C) in sorted(self._hedge.items())]
 
     def sensor_backoff(self) -> list[tuple[str, float]]:
         """The one-number sensor explanations the onset supports while the bank is open, whatever wins:
@@ -711,15 +752,21 @@ class HypothesisBank:
         cross terms, and weighed by the other state's bound (3 on x1 in the x2-bound cases) they closed the x2
         band (tuning/sensor-channel2-050-x2-bound-100: harm 1.20 -> 18.9, the loop locked up)."""
         bo = self.sensor_backoff()
-        if not bo:
+        hg = self._hedge
+        if not bo and not hg:
             return None
         C_now = model.structural_matrices()[2]                     # only when there is a gain to weigh
-        rel = np.diag(np.linalg.solve(self._C0.T, C_now.T).T)      # C_now C_event^-1
-        frac = np.zeros(len(rel))
-        for fam, g in bo:
-            for i in GAIN_ROWS[fam]:
-                if rel[i] > 0 and g < rel[i]:
-                    frac[i] = max(frac[i], 1.0 - g / rel[i])
+        frac = np.zeros(len(C_now))
+        if bo:
+            rel = np.diag(np.linalg.solve(self._C0.T, C_now.T).T)      # C_now C_event^-1
+            for fam, g in bo:
+                for i in GAIN_ROWS[fam]:
+                    if rel[i] > 0 and g < rel[i]:
+                        frac[i] = max(frac[i], 1.0 - g / rel[i])
+        for i, (g, C_ref) in hg.items():        # `hedge`: against the sensor that fitted g
+            r = float(np.linalg.solve(C_ref.T, C_now.T).T[i, i])
+            if r > 0 and g < r:
+                frac[i] = max(frac[i], 1.0 - g / r)
         return frac if frac.any() else None
 
     def _gain_batch(self, pairs: list[tuple[str, bool]], Sxx: np.ndarray, Sx1: np.ndarray) -> _GainBatch:

@@ -446,7 +446,7 @@ class Controller:
             if self.spec.tighten.inflate:
                 pv = pv * max(self.nis, 1.0)
             beta = tightening(self.spec.tighten, self.x_max, pv, self.monitor.s_bar)
-            if self.bank is not None and self.bank.open:
+            if self.bank is not None:
                 beta = self._sensor_backoff(beta)
         else:
             beta = np.zeros((self.N, m.nx))

@@ -79,6 +79,23 @@ def test_the_sensor_backoff_keeps_a_sensor_gain_loss_off_the_bound(variants):
     assert np.mean([m["rmse_x1_post"] for m in on]) < 1.05 * np.mean([m["rmse_x1_post"] for m in no])
 
 
+@pytest.mark.slow
+def test_the_hedge_keeps_a_channel_gain_loss_at_a_zero_crossing_off_the_bound(variants):
+    """C -> diag(0.65, 1) at a zero crossing of x1 (no jump: no onset, so no back-off), |x1| <= 1.05: the
+    bank decides A (the same F as the sensor change; G does not tell them apart in closed loop) and the
+    filter reads 0.65 x1, so without the hedge the plan rides every peak at x1 ~ 1.45. With it the bound on
+    x1_hat is backed off by 1 - g from the first fit that has A on top, and stays so after the bank closes."""
+    sc = load_scenario_file(str(SUITE / "sensor-channel1-065-x1-bound-105.json"))
+    base = registry.get_controller("cf")
+    off = _variant(variants, "cf-no-hedge", hypotheses=replace(base.hypotheses, hedge_nats=-1.0))
+    seeds = (0, 1)
+    on = [registry.run_closed_loop(sc, "cf", seed=s).metrics for s in seeds]
+    no = [registry.run_closed_loop(sc, off, seed=s).metrics for s in seeds]
+    v_on, v_off = sum(m["violations"] for m in on), sum(m["violations"] for m in no)
+    assert v_off > 200 and v_on < 0.2 * v_off, (v_on, v_off)
+    assert np.mean([m["rmse_x1_post"] for m in on]) < np.mean([m["rmse_x1_post"] for m in no])
+
+
 def test_a_wrong_adaptation_is_undone_when_it_predicts_worse_than_the_start():
     """Do no harm: corrupt the adapted model (A far off, hypothesis A) on a plant that never shifts;
     the shadow filter of the starting model predicts better, so the controller returns to it."""
