@@ -721,7 +721,12 @@ class HypothesisBank:
         direction, `c_prior`), but the true state may then be 1 / g times the estimate, so the controller
         backs the bound of that row off by 1 - g (`backoff_fractions`), while the model has not taken the
         gain on, for as long as the ambiguity stands: the hedge stays after the bank closes, since no later
-        data tell the two apart either. The hedge is the row's latest such fit."""
+        data tell the two apart either. The hedge is the row's latest such fit; a fit with another
+        hypothesis on top, or with the family further behind, does not withdraw it: in closed loop neither
+        is evidence against the sensor reading (tried: withdrawing on a family that fell more than
+        `hedge_nats` behind A took the hedge off in the linear model's runs of
+        tuning/sensor-channel1-065-x1-bound-105, where A's free F absorbs the plant's tanh bend at
+        x1 ~ 1.4 better than the true sensor family: 120 -> 251 violations over seeds 0-9)."""
         return [(i, g, C) for i, (g, C) in sorted(self._hedge.items())]
 
     def sensor_backoff(self) -> list[tuple[str, float]]:
