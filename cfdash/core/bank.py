@@ -200,6 +200,16 @@ def _gain_rows(pairs: tuple[tuple[str, bool], ...]) -> tuple[np.ndarray, np.ndar
 
 
 @lru_cache(maxsize=32)
+def _repeated(pairs: tuple[tuple[str, bool], ...], m: int) -> tuple[np.ndarray, np.ndarray]:
+    """`_gain_rows`' rows (K, 2) and free (K,), each repeated m times in place (read-only)."""
+    rows, free, _, _ = _gain_rows(pairs)
+    out = (np.repeat(rows, m, axis=0), np.repeat(free, m))
+    for a in out:
+        a.setflags(write=False)
+    return out
+
+
+@lru_cache(maxsize=32)
 def _diag_places(H: int, L: int, diag: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """For `_ell`'s rows h reading column h % diag: the rows hs with a change point in sight, their change
     points j = h % diag - 1 and j + 1, and the mask (H, L+1, 1) of the samples before each row's j."""
@@ -792,12 +802,13 @@ class HypothesisBank:
         return _GainBatch(pairs, rows, free, sensors, wof, rows2, free2)
 
     @staticmethod
-    def _gain_jac(gb: _GainBatch, th: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Sensors, [F | G] and the forward differences -d[F | G]/d th (step 1e-6) of a batch at th (K,)."""
+    def _gain_jac(gb: _GainBatch, th: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """Sensors, [F | G] and the forward differences -d[F | G]/d th (step 1e-6) of a batch at th (K,);
+        and the sensors at th + 1e-6 (the same numbers `gb.sensors(th + 1e-6, gb.rows)` gives)."""
         K, h = len(th), 1e-6
         Cs = gb.sensors(np.concatenate([th, th + h]), gb.rows2)
         W = gb.wof(Cs, gb.free2)
-        return Cs[:K], W[:K], (W[:K] - W[K:]) / h
+        return Cs[:K], W[:K], (W[:K] - W[K:]) / h, Cs[K:]
 
     def _gain_fit(self, gb: _GainBatch, Sxx: np.ndarray, Sx1: np.ndarray) -> np.ndarray:
         """The batch's window fits th (K,): Gauss-Newton as `_gauss_newton`, warm-started, stored."""
@@ -806,7 +817,7 @@ class HypothesisBank:
         th = np.array([1.0 if v is None else float(v[0]) for v in known])
         S1x = Sx1.T
         for _ in range(self.cfg.gn_iters if any(v is None for v in known) else self.cfg.warm_iters):
-            _, W, Ms = self._gain_jac(gb, th)
+            _, W, Ms, _ = self._gain_jac(gb, th)
             JtJ = np.einsum("kab,kab->k", Ms, Ms @ Sxx)
             Jtr = np.einsum("kab,kab->k", Ms, S1x[None] - W @ Sxx)
             with np.errstate(all="ignore"):
@@ -827,15 +838,16 @@ class HypothesisBank:
         h = 1e-6
         pen = (1.0 + 2.0 * free) * 0.5 * np.log(n)
         if X is None:
-            Cs, W, _ = self._gain_jac(gb, th)
+            Cs, W, _, _ = self._gain_jac(gb, th)
             sc = _loglik_rss2(self._rss(W, Sxx, Sx1, S11), n) - pen
             return sc, sc
         # the jump steps: one Gauss-Newton step per change point j on the window plus the jump at j
-        Cs, W, Ms = self._gain_jac(gb, th)
+        Cs, W, Ms, Ch = self._gain_jac(gb, th)
         JtJ = np.einsum("kab,kab->k", Ms, Ms @ Sxx)
         Jtr = np.einsum("kab,kab->k", Ms, S1x[None] - W @ Sxx)
-        Wt = self._wt(Cs)
-        Mt = (Wt - self._wt(gb.sensors(th + h, rows))) / h
+        Wt2 = self._wt(np.concatenate([Cs, Ch]))          # at th and at th + h, one batch
+        Wt = Wt2[:K]
+        Mt = (Wt - Wt2[K:]) / h
         x, y1 = X[:, :3], X[:, 3:]
         J = _per_sample(Mt, x)                                                  # (K, L+1, 2)
         r = y1[None] - _per_sample(Wt, x)
@@ -844,8 +856,9 @@ class HypothesisBank:
         step[~np.isfinite(step)] = 0.0
         ths = np.concatenate([th[:, None], th[:, None] + step], axis=1)         # (K, L+2)
         m = ths.shape[1]
-        Cs = gb.sensors(ths.ravel(), np.repeat(rows, m, axis=0))
-        Wc, Wt = gb.wof(Cs, np.repeat(free, m)), self._wt(Cs)
+        rows_m, free_m = _repeated(tuple(gb.pairs), m)
+        Cs = gb.sensors(ths.ravel(), rows_m)
+        Wc, Wt = gb.wof(Cs, free_m), self._wt(Cs)
         R = self._rss(Wc, Sxx, Sx1, S11)
         ell = self._ell(X, W0, Wc, Wt, R / n, diag=m)                           # (K m,): ell[h, h % m]
         lw = _loglik_rss2(R, n)
