@@ -675,17 +675,25 @@ class HypothesisBank:
                 fam_sc0.update(zip(gb.pairs, g0.tolist()))
             if self._theta is not theta:    # the bank restarted meanwhile: these fits are stale
                 return {}
-            for hyp, free_g in (("C", False), ("B+C", True)):
-                fams = [f for f in self.cfg.sensor_families if (f, free_g) in fam_sc]
-                if hyp not in hyps or not fams:
-                    continue
-                sc = np.array([fam_sc[(f, free_g)] for f in fams])
-                self.sensor_family[hyp] = fams[int(np.argmax(sc))]
-                if hyp == "C":
-                    self._family_scores = dict(zip(fams, sc.tolist()))
-                out[hyp] = float(_logsumexp(sc[None])[0] - np.log(len(sc))) - self.cfg.c_prior
-                sc0 = np.array([fam_sc0[(f, free_g)] for f in fams])
-                out0[hyp] = float(_logsumexp(sc0[None])[0] - np.log(len(sc0))) - self.cfg.c_prior
+            # each hypothesis' mixture over its families, both hypotheses and with / without the onset in
+            # one pass (rows padded with -inf: exp gives +0.0, which leaves each row's sum as it was)
+            mixed = [(hyp, [f for f in self.cfg.sensor_families if (f, free_g) in fam_sc], free_g)
+                     for hyp, free_g in (("C", False), ("B+C", True)) if hyp in hyps]
+            mixed = [(hyp, fams, free_g) for hyp, fams, free_g in mixed if fams]
+            if mixed:
+                width = max(len(fams) for _, fams, _ in mixed)
+                grid = np.full((2 * len(mixed), width), -np.inf)
+                for r, (hyp, fams, free_g) in enumerate(mixed):
+                    grid[2 * r, :len(fams)] = [fam_sc[(f, free_g)] for f in fams]
+                    grid[2 * r + 1, :len(fams)] = [fam_sc0[(f, free_g)] for f in fams]
+                lse = _logsumexp(grid).tolist()
+                for r, (hyp, fams, free_g) in enumerate(mixed):
+                    sc = grid[2 * r, :len(fams)]
+                    self.sensor_family[hyp] = fams[int(np.argmax(sc))]
+                    if hyp == "C":
+                        self._family_scores = dict(zip(fams, sc.tolist()))
+                    out[hyp] = float(lse[2 * r] - np.log(len(fams))) - self.cfg.c_prior
+                    out0[hyp] = float(lse[2 * r + 1] - np.log(len(fams))) - self.cfg.c_prior
         self._scores0 = out0
         if onset and "C" in hyps and fam_sc:
             # what the onset adds to each one-number sensor family over what it adds to the best hypothesis
@@ -789,6 +797,7 @@ class HypothesisBank:
         as one batch: which rows of C0 the gain scales, which have G free, and their sensors and [F | G]."""
         C0, A0, B0 = self._C0, self._A0, self._B0
         rows, free, rows2, free2 = _gain_rows(tuple(pairs))
+        all_free, no_free = bool(free.all()), not free.any()
         S0u, S1u, Suu = Sxx[:2, 2], Sx1[2], max(float(Sxx[2, 2]), 1e-12)
 
         def sensors(th: np.ndarray, r: np.ndarray) -> np.ndarray:    # th (m,), r (m, 2) -> (m, 2, 2)
@@ -796,7 +805,12 @@ class HypothesisBank:
 
         def wof(Cs: np.ndarray, fr: np.ndarray) -> np.ndarray:       # [F | G] (m, 2, 3)
             F = Cs @ A0 @ np.linalg.inv(Cs)
-            G = np.where(fr[:, None], _profiled_g(F, S0u, S1u, Suu), Cs @ B0)
+            if all_free:            # a batch is one hypothesis' families: G free in all rows or in none
+                G = _profiled_g(F, S0u, S1u, Suu)
+            elif no_free:
+                G = Cs @ B0
+            else:
+                G = np.where(fr[:, None], _profiled_g(F, S0u, S1u, Suu), Cs @ B0)
             return np.concatenate([F, G[:, :, None]], axis=2)
 
         return _GainBatch(pairs, rows, free, sensors, wof, rows2, free2)
