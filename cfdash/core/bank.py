@@ -199,6 +199,22 @@ def _gain_rows(pairs: tuple[tuple[str, bool], ...]) -> tuple[np.ndarray, np.ndar
     return out
 
 
+def _prefix_suffix(a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """For a, b (H, n): P (H, n+1) with P[:, j] = sum of a[:, :j], and S (H, n+1) with S[:, j] = sum of
+    b[:, j:] (S[:, n] = 0), each summed in order by one cumsum written in place (the same sums as a cumsum
+    concatenated with a column of zeros)."""
+    H, n = a.shape
+    P = np.zeros((H, n + 1))
+    np.cumsum(a, axis=1, out=P[:, 1:])
+    S = np.zeros((H, n + 1))
+    np.cumsum(b[:, ::-1], axis=1, out=S[:, n - 1::-1])
+    return P, S
+
+
+#: the last `HypothesisBank._ell` call's (X, W0, residuals of W0 on X), reused while X and W0 are the same arrays
+_R_OLD: list[tuple[np.ndarray, np.ndarray, np.ndarray] | None] = [None]
+
+
 @lru_cache(maxsize=32)
 def _repeated(pairs: tuple[tuple[str, bool], ...], m: int) -> tuple[np.ndarray, np.ndarray]:
     """`_gain_rows`' rows (K, 2) and free (K,), each repeated m times in place (read-only)."""
@@ -335,6 +351,9 @@ class HypothesisBank:
         # the one-channel gain losses the data could not rule out (`hedge`): output row -> (g, the sensor
         # C0 of the window that fitted g); kept across windows and after the bank closes
         self._hedge: dict[int, tuple[float, np.ndarray]] = {}
+        # per-window memos of `_onset_samples` and `_event_map`, keyed by the arrays they are made from
+        self._onset_c: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
+        self._event_c: tuple[np.ndarray, ...] | None = None
         # a refit in progress: its parts and the window size it was taken at (`_fit_parts`)
         self._job: tuple[Generator[None, None, dict[str, float]], int] | None = None
         self._k = 0
@@ -619,11 +638,9 @@ class HypothesisBank:
         M, n = st.M, st.n
         Sxx, Sx1, S11 = M[:3, :3], M[:3, 3:], M[3:, 3:]     # x = (y0, u): regressors; y1: targets
         S0u, S1u, Suu = M[:2, 2], M[3:, 2], float(M[2, 2])
-        A0, B0, C0 = self._A0, self._B0, self._C0
-        F0 = C0 @ A0 @ np.linalg.inv(C0)
-        G0 = C0 @ B0
+        F0, G0, W0 = self._event_map()
         hyps = self.cfg.hypotheses
-        W: dict[str, np.ndarray] = {"none": _w(F0, G0)}     # each hypothesis' fitted [F | G] (2 x 3)
+        W: dict[str, np.ndarray] = {"none": W0}     # each hypothesis' fitted [F | G] (2 x 3)
         if "gain" in hyps or "B" in hyps:
             uZ = S1u - F0 @ S0u                        # sum u (y1 - F0 y0)
             if "gain" in hyps:
@@ -683,17 +700,17 @@ class HypothesisBank:
             if mixed:
                 width = max(len(fams) for _, fams, _ in mixed)
                 grid = np.full((2 * len(mixed), width), -np.inf)
-                for r, (hyp, fams, free_g) in enumerate(mixed):
-                    grid[2 * r, :len(fams)] = [fam_sc[(f, free_g)] for f in fams]
-                    grid[2 * r + 1, :len(fams)] = [fam_sc0[(f, free_g)] for f in fams]
+                for i, (_, fams, free_g) in enumerate(mixed):
+                    grid[2 * i, :len(fams)] = [fam_sc[(f, free_g)] for f in fams]
+                    grid[2 * i + 1, :len(fams)] = [fam_sc0[(f, free_g)] for f in fams]
                 lse = _logsumexp(grid).tolist()
-                for r, (hyp, fams, free_g) in enumerate(mixed):
-                    sc = grid[2 * r, :len(fams)]
+                for i, (hyp, fams, _) in enumerate(mixed):
+                    sc = grid[2 * i, :len(fams)]
                     self.sensor_family[hyp] = fams[int(np.argmax(sc))]
                     if hyp == "C":
                         self._family_scores = dict(zip(fams, sc.tolist()))
-                    out[hyp] = float(lse[2 * r] - np.log(len(fams))) - self.cfg.c_prior
-                    out0[hyp] = float(lse[2 * r + 1] - np.log(len(fams))) - self.cfg.c_prior
+                    out[hyp] = float(lse[2 * i] - np.log(len(fams))) - self.cfg.c_prior
+                    out0[hyp] = float(lse[2 * i + 1] - np.log(len(fams))) - self.cfg.c_prior
         self._scores0 = out0
         if onset and "C" in hyps and fam_sc:
             # what the onset adds to each one-number sensor family over what it adds to the best hypothesis
@@ -847,7 +864,7 @@ class HypothesisBank:
         """`_sensor_score` of a batch of one-number sub-families from their window fits th (`_gain_fit`),
         all at once: the same jump steps and onset as there, batched."""
         K = len(th)
-        rows, free = gb.rows, gb.free
+        free = gb.free
         S1x = Sx1.T
         h = 1e-6
         pen = (1.0 + 2.0 * free) * 0.5 * np.log(n)
@@ -924,9 +941,29 @@ class HypothesisBank:
         return S11 - WS - WS.transpose(0, 2, 1) + Ws @ Sxx @ Ws.transpose(0, 2, 1)
 
     def _onset_samples(self) -> np.ndarray:
-        """(L+1, 5): the samples before the event, then the event's own first sample."""
+        """(L+1, 5): the samples before the event, then the event's own first sample (read-only; the same
+        array for every fit of a window)."""
         assert self._q is not None
-        return np.vstack([self._pre, self._q[None, :]])
+        c = self._onset_c
+        if c is None or c[0] is not self._pre or c[1] is not self._q:
+            X = np.vstack([self._pre, self._q[None, :]])
+            X.setflags(write=False)
+            c = self._onset_c = (self._pre, self._q, X)
+        return c[2]
+
+    def _event_map(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """F0 = C0 A0 C0^-1, G0 = C0 B0 and [F0 | G0] of the model at the event (read-only; computed once
+        a window: the same arrays for each of its fits)."""
+        c = self._event_c
+        if c is None or c[0] is not self._A0 or c[1] is not self._B0 or c[2] is not self._C0:
+            A0, B0, C0 = self._A0, self._B0, self._C0
+            F0 = C0 @ A0 @ np.linalg.inv(C0)
+            G0 = C0 @ B0
+            W0 = _w(F0, G0)
+            for a in (F0, G0, W0):
+                a.setflags(write=False)
+            c = self._event_c = (A0, B0, C0, F0, G0, W0)
+        return c[3], c[4], c[5]
 
     def _wt(self, cs: np.ndarray) -> np.ndarray:
         """[F | G] (k, 2, 3) of the step at which the sensor changes to C: y[tau] = C A0 C0^-1 y[tau-1]
@@ -1009,13 +1046,20 @@ class HypothesisBank:
             return y1[None] - _per_sample(W, x)
 
         r_reg = res(Ws)
-        r_old = res(W0[None])   # the model at the event is the same for every row: its residuals once
+        # the model at the event is the same for every row: its residuals once (and once a window: X and
+        # W0 are the same arrays for each fit of a window, `_onset_samples`, `_event_map`)
+        memo = _R_OLD[0]
+        if memo is not None and memo[0] is X and memo[1] is W0:
+            r_old = memo[2]
+        else:
+            r_old = res(W0[None])
+            r_old.setflags(write=False)
+            _R_OLD[0] = (X, W0, r_old)
         # (einsum's products for one entry do not depend on the other entries: the same numbers as H copies)
         if diag is None:
             reg = logp(r_reg)
             old = logp(np.repeat(r_old, H, axis=0))
-            c_old = np.concatenate([np.zeros((H, 1)), np.cumsum(old, axis=1)], axis=1)        # sum over i < j
-            c_reg = np.concatenate([np.cumsum(reg[:, ::-1], axis=1)[:, ::-1], np.zeros((H, 1))], axis=1)  # i >= j
+            c_old, c_reg = _prefix_suffix(old, reg)     # sums over i < j (of old), over i >= j (of reg)
             trans = reg if Wt is Ws else logp(res(Wt))
             js = np.arange(L + 1)
             ell = c_old[:, js] + trans[:, js] + c_reg[:, js + 1]
@@ -1028,8 +1072,7 @@ class HypothesisBank:
         r = np.where(before, r_old, r_reg)
         r[hs, j] = y1[j] - np.einsum("hab,hb->ha", Wt[hs], x[j])
         lg = logp(r)
-        c_old = np.concatenate([np.zeros((H, 1)), np.cumsum(lg, axis=1)], axis=1)          # sum over i < j
-        c_reg = np.concatenate([np.cumsum(lg[:, ::-1], axis=1)[:, ::-1], np.zeros((H, 1))], axis=1)  # i > j
+        c_old, c_reg = _prefix_suffix(lg, lg)       # sums over i < j, over i > j
         out = c_reg[:, 0].copy()                                   # col 0: every sample at the fit
         out[hs] = c_old[hs, j] + lg[hs, j] + c_reg[hs, j1]
         return out

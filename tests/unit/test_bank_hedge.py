@@ -5,11 +5,10 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from test_bank_onset import A0, B0, C0, T_CHANGE, _data, _model
 
 from cfdash.core.bank import HypothesisBank, HypothesisConfig
 from cfdash.core.models.linear import LinearModel
-
-from test_bank_onset import A0, B0, C0, T_CHANGE, _data, _model
 
 # no onset term: a change at a zero crossing of the channel, where the sensor change makes no jump
 NO_ONSET = HypothesisConfig(onset_steps=0)

@@ -158,3 +158,32 @@ def test_clones_share_memos_without_changing_numbers(deep):
     assert orig.get_params().tobytes() == theta.tobytes()
     assert orig.get_params() is not orig.get_params()   # a fresh, writable array each call
     assert orig.get_params().flags.writeable
+
+
+def test_prefix_suffix_sums_equal_the_concatenated_cumsums():
+    from cfdash.core.bank import _prefix_suffix
+
+    rng = np.random.default_rng(3)
+    for H, n in [(1, 1), (6, 9), (30, 9), (66, 10)]:
+        a, b = rng.standard_normal((H, n)), rng.standard_normal((H, n))
+        P, S = _prefix_suffix(a, b)
+        assert np.array_equal(P, np.concatenate([np.zeros((H, 1)), np.cumsum(a, axis=1)], axis=1))
+        assert np.array_equal(S, np.concatenate([np.cumsum(b[:, ::-1], axis=1)[:, ::-1], np.zeros((H, 1))], axis=1))
+
+
+def test_the_onset_memo_gives_the_numbers_of_a_fresh_computation():
+    # `_ell` reuses the event model's residuals while X and W0 are the same arrays; copies (a miss) must
+    # give the same densities bit for bit
+    from cfdash.core import bank as bk
+
+    rng = np.random.default_rng(4)
+    X = rng.standard_normal((9, 5))
+    W0 = rng.standard_normal((2, 3))
+    Ws = rng.standard_normal((6, 2, 3))
+    S = np.tile(np.eye(2) * 0.01, (6, 1, 1))
+    for diag in (None, 3):
+        bk._R_OLD[0] = None
+        first = bk.HypothesisBank._ell(X, W0, Ws, Ws, S, diag=diag)
+        again = bk.HypothesisBank._ell(X, W0, Ws, Ws, S, diag=diag)          # a hit
+        fresh = bk.HypothesisBank._ell(X.copy(), W0.copy(), Ws, Ws, S, diag=diag)  # a miss
+        assert np.array_equal(first, again) and np.array_equal(first, fresh)
