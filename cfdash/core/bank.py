@@ -211,10 +211,6 @@ def _prefix_suffix(a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray
     return P, S
 
 
-#: the last `HypothesisBank._ell` call's (X, W0, residuals of W0 on X), reused while X and W0 are the same arrays
-_R_OLD: list[tuple[np.ndarray, np.ndarray, np.ndarray] | None] = [None]
-
-
 @lru_cache(maxsize=32)
 def _repeated(pairs: tuple[tuple[str, bool], ...], m: int) -> tuple[np.ndarray, np.ndarray]:
     """`_gain_rows`' rows (K, 2) and free (K,), each repeated m times in place (read-only)."""
@@ -313,7 +309,7 @@ class WindowStats(NamedTuple):
 class _GainBatch(NamedTuple):
     """A batch of one-number sensor sub-families (`HypothesisBank._gain_batch`)."""
 
-    pairs: list[tuple[str, bool]]   # (family, G free)
+    pairs: tuple[tuple[str, bool], ...]   # (family, G free)
     rows: np.ndarray                # (K, 2): which rows of C0 each gain scales
     free: np.ndarray                # (K,): G free (B+C) or G = C B0 (C)
     sensors: Callable[[np.ndarray, np.ndarray], np.ndarray]   # (th (m,), rows (m, 2)) -> C (m, 2, 2)
@@ -351,9 +347,11 @@ class HypothesisBank:
         # the one-channel gain losses the data could not rule out (`hedge`): output row -> (g, the sensor
         # C0 of the window that fitted g); kept across windows and after the bank closes
         self._hedge: dict[int, tuple[float, np.ndarray]] = {}
-        # per-window memos of `_onset_samples` and `_event_map`, keyed by the arrays they are made from
+        # per-window memos of `_onset_samples`, `_event_map` and `_old_residuals`, keyed by the arrays they
+        # are made from
         self._onset_c: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
         self._event_c: tuple[np.ndarray, ...] | None = None
+        self._r_old_c: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
         # a refit in progress: its parts and the window size it was taken at (`_fit_parts`)
         self._job: tuple[Generator[None, None, dict[str, float]], int] | None = None
         self._k = 0
@@ -659,7 +657,7 @@ class HypothesisBank:
         onset = len(self._pre) > 0 and self._q is not None and st.n == len(self._buf)
         if onset:   # the change point, marginalised: a uniform prior over its L + 2 places
             X = self._onset_samples()
-            ell = self._ell(X, W["none"], Ws, Ws, R / n)
+            ell = self._ell(X, W0, Ws, Ws, R / n, r_old=self._old_residuals(X, W0))
             ll = ll + _logsumexp(ell) - np.log(ell.shape[1])
         log_n = np.log(n)
         out = {k: v - HYPOTHESIS_DOF[k] * 0.5 * log_n for k, v in zip(names, ll.tolist())}
@@ -739,7 +737,7 @@ class HypothesisBank:
                 continue
             g = float(th[0])
             if 0.0 < g < 1.0 and s >= best - self.cfg.hedge_nats and s >= none + self.cfg.margin:
-                self._hedge[GAIN_ROWS[fam][0]] = (g, self._C0.copy())
+                self._hedge[GAIN_ROWS[fam][0]] = (g, self._C0)   # (start() replaces C0, never writes it)
 
     def hedge(self) -> list[tuple[int, float, np.ndarray]]:
         """The one-channel sensor gain losses that the data could not rule out: [(output row i, g, C_ref)],
@@ -795,18 +793,22 @@ class HypothesisBank:
         hg = self._hedge
         if not bo and not hg:
             return None
-        C_now = model.structural_matrices()[2]                     # only when there is a gain to weigh
-        frac = np.zeros(len(C_now))
+        C_now = model.structural_sensor()                          # only when there is a gain to weigh
+
+        def moved(C_ref: np.ndarray) -> np.ndarray:                 # diag of C_now C_ref^-1
+            return np.diag(np.linalg.solve(C_ref.T, C_now.T).T)
+
+        # (row, g, the diagonal it is weighed against): the onset's gains against the event's sensor, the
+        # hedge's against the sensor of the window that fitted it
+        gains: list[tuple[int, float, np.ndarray]] = []
         if bo:
-            rel = np.diag(np.linalg.solve(self._C0.T, C_now.T).T)      # C_now C_event^-1
-            for fam, g in bo:
-                for i in GAIN_ROWS[fam]:
-                    if rel[i] > 0 and g < rel[i]:
-                        frac[i] = max(frac[i], 1.0 - g / rel[i])
-        for i, (g, C_ref) in hg.items():        # `hedge`: against the sensor that fitted g
-            r = float(np.linalg.solve(C_ref.T, C_now.T).T[i, i])
-            if r > 0 and g < r:
-                frac[i] = max(frac[i], 1.0 - g / r)
+            rel = moved(self._C0)
+            gains += [(i, g, rel) for fam, g in bo for i in GAIN_ROWS[fam]]
+        gains += [(i, g, moved(C_ref)) for i, (g, C_ref) in hg.items()]
+        frac = np.zeros(len(C_now))
+        for i, g, r in gains:
+            if r[i] > 0 and g < r[i]:
+                frac[i] = max(frac[i], 1.0 - g / r[i])
         return frac if frac.any() else None
 
     def _gain_batch(self, pairs: list[tuple[str, bool]], Sxx: np.ndarray, Sx1: np.ndarray) -> _GainBatch:
@@ -830,7 +832,7 @@ class HypothesisBank:
                 G = np.where(fr[:, None], _profiled_g(F, S0u, S1u, Suu), Cs @ B0)
             return np.concatenate([F, G[:, :, None]], axis=2)
 
-        return _GainBatch(pairs, rows, free, sensors, wof, rows2, free2)
+        return _GainBatch(tuple(pairs), rows, free, sensors, wof, rows2, free2)
 
     @staticmethod
     def _gain_jac(gb: _GainBatch, th: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
@@ -887,11 +889,11 @@ class HypothesisBank:
         step[~np.isfinite(step)] = 0.0
         ths = np.concatenate([th[:, None], th[:, None] + step], axis=1)         # (K, L+2)
         m = ths.shape[1]
-        rows_m, free_m = _repeated(tuple(gb.pairs), m)
+        rows_m, free_m = _repeated(gb.pairs, m)
         Cs = gb.sensors(ths.ravel(), rows_m)
         Wc, Wt = gb.wof(Cs, free_m), self._wt(Cs)
         R = self._rss(Wc, Sxx, Sx1, S11)
-        ell = self._ell(X, W0, Wc, Wt, R / n, diag=m)                           # (K m,): ell[h, h % m]
+        ell = self._ell(X, W0, Wc, Wt, R / n, diag=m, r_old=self._old_residuals(X, W0))   # (K m,): ell[h, h % m]
         lw = _loglik_rss2(R, n)
         lc = (lw + ell).reshape(K, m)
         # the gain at the most likely change point (column 0 is "no onset in sight": no jump gain then)
@@ -914,7 +916,7 @@ class HypothesisBank:
             Wc, Wt = f(Cs), self._wt(Cs)
             R = self._rss(Wc, Sxx, Sx1, S11)
             lw = _loglik_rss2(R, n)
-            lc = lw + self._ell(X, W0, Wc, Wt, R / n, diag=len(ths))   # ell[k, k]
+            lc = lw + self._ell(X, W0, Wc, Wt, R / n, diag=len(ths), r_old=self._old_residuals(X, W0))  # ell[k, k]
             sc = float(_logsumexp(lc[None])[0] - np.log(len(ths)))
             sc0 = float(lw[0])                                          # row 0: the window's fit
         else:
@@ -949,6 +951,16 @@ class HypothesisBank:
             X = np.vstack([self._pre, self._q[None, :]])
             X.setflags(write=False)
             c = self._onset_c = (self._pre, self._q, X)
+        return c[2]
+
+    def _old_residuals(self, X: np.ndarray, W0: np.ndarray) -> np.ndarray:
+        """(1, L+1, 2): the residuals y1 - W0 x of the model at the event on the onset samples, as `_ell`
+        computes them (read-only; once a window: X and W0 are the same arrays for each of its fits)."""
+        c = self._r_old_c
+        if c is None or c[0] is not X or c[1] is not W0:
+            r = X[:, 3:][None] - _per_sample(W0[None], X[:, :3])
+            r.setflags(write=False)
+            c = self._r_old_c = (X, W0, r)
         return c[2]
 
     def _event_map(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -1017,7 +1029,7 @@ class HypothesisBank:
 
     @staticmethod
     def _ell(X: np.ndarray, W0: np.ndarray, Ws: np.ndarray, Wt: np.ndarray, S: np.ndarray,
-             diag: int | None = None) -> np.ndarray:
+             diag: int | None = None, r_old: np.ndarray | None = None) -> np.ndarray:
         """Log densities (H, L+2) of the samples around the onset for each change point.
 
         The window fits above see only samples from after the event, where a sensor change C and an
@@ -1046,15 +1058,8 @@ class HypothesisBank:
             return y1[None] - _per_sample(W, x)
 
         r_reg = res(Ws)
-        # the model at the event is the same for every row: its residuals once (and once a window: X and
-        # W0 are the same arrays for each fit of a window, `_onset_samples`, `_event_map`)
-        memo = _R_OLD[0]
-        if memo is not None and memo[0] is X and memo[1] is W0:
-            r_old = memo[2]
-        else:
+        if r_old is None:   # the model at the event is the same for every row: its residuals once
             r_old = res(W0[None])
-            r_old.setflags(write=False)
-            _R_OLD[0] = (X, W0, r_old)
         # (einsum's products for one entry do not depend on the other entries: the same numbers as H copies)
         if diag is None:
             reg = logp(r_reg)

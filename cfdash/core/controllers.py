@@ -342,12 +342,13 @@ class Controller:
         return basis
 
     def _sensor_backoff(self, beta: np.ndarray) -> np.ndarray:
-        """The bound's margin for a sensor gain that the onset supports and the model has not (yet) taken
-        on (`HypothesisBank.backoff_fractions`): where the estimate of x_i reads g / g_now times the true one,
+        """The bound's margin for a sensor gain that the onset supports, or that the bank hedges, and the
+        model has not (yet) taken on (`HypothesisBank.backoff_fractions`): where the estimate of x_i reads g / g_now times the true one,
         the box holds the true state while |x_hat_i| <= x_max_i - (1 - g / g_now) x_max_i. Whatever the
         bank's winner: before a decision the data cannot tell this sensor gain from an actuator gain, and
-        after a C decision the C block moves at the rate limit. Measured in docs/reorganisation.md ("The
-        sensor back-off")."""
+        after a C decision the C block moves at the rate limit. Also for the bank's hedge of a one-channel
+        gain loss, which stands after the bank has closed (`HypothesisBank.hedge`). Measured in
+        docs/reorganisation.md ("The sensor back-off", "the hedge")."""
         assert self.bank is not None and self.spec.tighten is not None
         frac = self.bank.backoff_fractions(self.model)
         if frac is None:

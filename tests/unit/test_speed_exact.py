@@ -172,18 +172,43 @@ def test_prefix_suffix_sums_equal_the_concatenated_cumsums():
 
 
 def test_the_onset_memo_gives_the_numbers_of_a_fresh_computation():
-    # `_ell` reuses the event model's residuals while X and W0 are the same arrays; copies (a miss) must
-    # give the same densities bit for bit
-    from cfdash.core import bank as bk
+    # `_ell` takes the event model's residuals from `HypothesisBank._old_residuals` (once a window, while X and
+    # W0 are the same arrays); with them, without them (computed inside) and from copies (a miss) it must give
+    # the same densities bit for bit
+    from cfdash.core.bank import HypothesisBank, HypothesisConfig
 
     rng = np.random.default_rng(4)
     X = rng.standard_normal((9, 5))
     W0 = rng.standard_normal((2, 3))
     Ws = rng.standard_normal((6, 2, 3))
     S = np.tile(np.eye(2) * 0.01, (6, 1, 1))
+    bank = HypothesisBank(HypothesisConfig())
+    assert bank._old_residuals(X, W0) is bank._old_residuals(X, W0)            # a hit
     for diag in (None, 3):
-        bk._R_OLD[0] = None
-        first = bk.HypothesisBank._ell(X, W0, Ws, Ws, S, diag=diag)
-        again = bk.HypothesisBank._ell(X, W0, Ws, Ws, S, diag=diag)          # a hit
-        fresh = bk.HypothesisBank._ell(X.copy(), W0.copy(), Ws, Ws, S, diag=diag)  # a miss
-        assert np.array_equal(first, again) and np.array_equal(first, fresh)
+        inside = HypothesisBank._ell(X, W0, Ws, Ws, S, diag=diag)
+        given = HypothesisBank._ell(X, W0, Ws, Ws, S, diag=diag, r_old=bank._old_residuals(X, W0))
+        fresh = HypothesisBank._ell(X.copy(), W0.copy(), Ws, Ws, S, diag=diag,
+                                    r_old=bank._old_residuals(X.copy(), W0.copy()))   # a miss
+        assert np.array_equal(inside, given) and np.array_equal(inside, fresh)
+
+
+def test_structural_matrices_fits_again_only_what_theta_moved(deep):
+    # the deep model memoises its two least-squares fits by the part of theta each reads; after a move of the
+    # A block or of the C block it must give what a model that never fitted gives, bit for bit
+    m = deep.clone()
+    theta0 = m.get_params()
+    blocks = m.param_blocks()
+    for block in ("A", "C"):
+        m.structural_matrices()
+        th = theta0.copy()
+        th[blocks[block]] += 0.01
+        m.set_params(th)
+        got = m.structural_matrices()
+        fresh = deep.clone()
+        fresh.set_params(th)
+        want = fresh.structural_matrices()
+        assert all(np.array_equal(g, w) for g, w in zip(got, want)), block
+        assert np.array_equal(m.structural_sensor(), want[2]) and np.array_equal(fresh.structural_sensor(), want[2])
+        got[2][0, 0] = 99.0          # a copy: the memo is not the caller's to write
+        assert np.array_equal(m.structural_matrices()[2], want[2])
+    m.set_params(theta0)

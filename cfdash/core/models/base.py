@@ -192,6 +192,11 @@ class LatentModel(ABC):
         """(A, B, C) of the model in output-space terms, for the structural bank."""
         raise NotImplementedError
 
+    def structural_sensor(self) -> np.ndarray:
+        """The C of `structural_matrices` alone (the bank's back-off reads it every step it backs off; a
+        family whose A and B cost more to find can skip them)."""
+        return self.structural_matrices()[2]
+
     def output_rows(self) -> list[np.ndarray]:
         """For each output channel i, the indices of theta (in the "C" block) that scale it: multiplying
         them by g multiplies that channel's predicted observation by g. Default: the C block is the

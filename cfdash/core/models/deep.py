@@ -265,6 +265,11 @@ class DeepModel(LatentModel):
         self._qcache: dict[bytes, np.ndarray] = {}
         self._set_b: bytes | None = None   # theta's bytes as `set_params` last wrote them (get_params' bytes)
         self._R_last: np.ndarray | None = None
+        # `structural_matrices`' fixed cloud of operating points, and its two fits keyed by the bytes of the
+        # part of theta each depends on (the transition head's, the observation head's: the C block)
+        self._cloud: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
+        self._fit_t: tuple[bytes, np.ndarray] | None = None
+        self._fit_o: tuple[bytes, np.ndarray] | None = None
         nz, ny, H = self.nz, self.ny, self.hidden
         if adapt == "skip":
             self._blocks = {"A": slice(0, nz * nz), "B": slice(nz * nz, nz * nz + nz),
@@ -507,19 +512,42 @@ class DeepModel(LatentModel):
             A, B, _ = self.transition(z0, 0.0, 0)
             C, _ = self.observation(z0, 0)
             return A.copy(), B.copy(), C.copy()
-        rng = np.random.default_rng(12345)
-        n = 400
-        x = rng.uniform(-1.2, 1.2, (n, self.nx))
-        z = x @ np.linalg.pinv(self.d.K).T
-        u_max = float(self.meta.get("plant_key", [2.0])[-1])
-        u = rng.uniform(-0.9, 0.9, n) * u_max
-        a = np.hstack([z, u[:, None]])
-        fz, _, _ = self.f.batch(a)
-        hz, _, _ = self.o.batch(z)
-        one = np.ones((n, 1))
-        W, *_ = np.linalg.lstsq(np.hstack([a, one]), fz, rcond=None)
-        V, *_ = np.linalg.lstsq(np.hstack([z, one]), hz, rcond=None)
-        return W[:nz].T.copy(), W[nz:nz + 1].T.copy(), V[:nz].T.copy()
+        z, a, one = self._fit_cloud()
+        # each fit again only when the part of theta it reads has moved (an adapting step moves one block)
+        theta, c = self.get_params(), self._blocks["C"]
+        kt = theta[:c.start].tobytes() + theta[c.stop:].tobytes()
+        if self._fit_t is None or self._fit_t[0] != kt:
+            fz, _, _ = self.f.batch(a)
+            self._fit_t = (kt, np.linalg.lstsq(np.hstack([a, one]), fz, rcond=None)[0])
+        W = self._fit_t[1]
+        return W[:nz].T.copy(), W[nz:nz + 1].T.copy(), self._sensor_fit(theta)
+
+    def structural_sensor(self) -> np.ndarray:
+        """The C of `structural_matrices` (region 'fit') alone: the observation head's fit, without the
+        transition head's 400-point batch."""
+        return self._sensor_fit(self.get_params())
+
+    def _sensor_fit(self, theta: np.ndarray) -> np.ndarray:
+        z, _, one = self._fit_cloud()
+        ko = theta[self._blocks["C"]].tobytes()
+        if self._fit_o is None or self._fit_o[0] != ko:
+            hz, _, _ = self.o.batch(z)
+            self._fit_o = (ko, np.linalg.lstsq(np.hstack([z, one]), hz, rcond=None)[0])
+        return self._fit_o[1][:self.nz].T.copy()
+
+    def _fit_cloud(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """`structural_matrices`' cloud of operating points (z, [z u], ones)."""
+        if self._cloud is None:      # the decoder's skip is not adapted: the cloud is fixed for the model
+            rng = np.random.default_rng(12345)
+            n = 400
+            x = rng.uniform(-1.2, 1.2, (n, self.nx))
+            z = x @ np.linalg.pinv(self.d.K).T
+            u_max = float(self.meta.get("plant_key", [2.0])[-1])
+            u = rng.uniform(-0.9, 0.9, n) * u_max
+            a = np.hstack([z, u[:, None]])
+            one = np.ones((n, 1))
+            self._cloud = (z, a, one)
+        return self._cloud
 
     def pred_innovation(self, belief: Belief, u: float, y: np.ndarray, t: int) -> tuple[np.ndarray, np.ndarray]:
         """(S, e) exactly as `pred_loglik_grad` computes them."""
