@@ -46,6 +46,8 @@ from .surprise import SurpriseMonitor, SurpriseStats
 from .tightening import TighteningConfig, plan_variances, tightening
 
 _dot = np.dot
+#: the sensor families whose C decision adapts only that channel's gain (`Controller._sensor_basis`)
+ONE_CHANNEL = ("channel1", "channel2")
 
 
 @dataclass(frozen=True)
@@ -305,22 +307,39 @@ class Controller:
         return bank.active(), anchor, goal
 
     def _sensor_basis(self, active: tuple[str, ...] | None) -> np.ndarray | None:
-        """While "B+C" wins with a one-number sensor family (a uniform gain, or one channel's gain), the C
-        block adapts within that family: its one free direction scales the observation rows the family
-        scales, from where they stood at the event; B keeps both its directions. That is the 3 numbers
-        the bank scored (B+C's k), not the 6 of B and C: with G free, the other 3 directions of C are not
-        seen in output space, and the gradient let them wander (tuning/combined-bc-constant seed 0:
-        C -> [[1.78, 0.23], [-0.53, 1.30]] by t = 400 for a true diag(1, 0.5)). A sensor change alone (C)
-        keeps all its directions: with G = C B0 the data see them. The restriction lasts while the bank is
-        open (its family fit current); once it closes, the gradient has every direction again. Kept after
-        the bank closes too (tried), the same case's x1 RMSE went 0.091 -> 0.076 but its cost_post 1.065 ->
-        1.149 (the deep model's above the oracle's), with the one-channel gain still 0.7 for a true 0.5: a
-        constant reference excites it poorly. None (every direction) otherwise."""
+        """Where the bank has put a sensor change in a one-number family, the C block adapts within that
+        family: its one free direction scales the observation rows the family scales, from where they
+        stood at the event (the other blocks of the decision keep all their directions). Two cases:
+
+        - "B+C" with a one-channel or uniform family, while the bank is open: that is the 3 numbers the
+          bank scored (B+C's k), not the 6 of B and C: with G free, the other 3 directions of C are not
+          seen in output space, and the gradient let them wander (tuning/combined-bc-constant seed 0:
+          C -> [[1.78, 0.23], [-0.53, 1.30]] by t = 400 for a true diag(1, 0.5)). Kept after the bank
+          closes too (tried twice), the same case's cost_post rose (1.065 -> 1.149 then, 1.13 -> 1.28 in
+          the ninth session): a constant reference excites the one-channel gain poorly.
+        - "C" with a one-channel family (channel1, channel2), open or closed: the other three directions of
+          C are seen, but they are where the linear model's mismatch with the plant (the tanh term) goes.
+          With no sensor change at all, the C that maximises the model's likelihood over 280 pre-shift
+          steps is [[1.07, 0.08], [-0.11, 1.00]] (14-20 nats above the true I), so a free C block drifts
+          there after any C decision and the estimate reads x1 at 0.92 and x2 at 0.86 of the truth
+          (validation/sensor-channel2-050 seeds 0-2: cost_post 1.354 against the oracle's 1.239; the
+          true C forced from t = 400 gives 1.238). The one-channel gain alone is unbiased (0.518, 0.511
+          for a true 0.5). The uniform family keeps every direction: its one gain is biased too (0.80-0.82
+          for a true 0.75) and restricting it cost three tuning cases (docs/reorganisation.md, "ninth
+          session"). A rotation ("full") keeps every direction as well.
+
+        None (every direction) otherwise."""
         bank, prior = self.bank, self.prior
-        if (bank is None or prior is None or not active or bank.winner != "B+C" or not bank.open
-                or bank.anchor is None):
+        if bank is None or prior is None or not active or bank.anchor is None:
             return None
-        fam = bank.sensor_family.get("B+C")
+        if bank.winner == "B+C" and bank.open:
+            fam = bank.sensor_family.get("B+C")
+        elif bank.winner == "C" and active == ("C",):
+            fam = bank.sensor_family.get("C")
+            if fam not in ONE_CHANNEL:
+                return None
+        else:
+            return None
         if fam not in GAIN_ROWS:
             return None
         # the same basis until the bank restarts (a new anchor) or the family or the blocks change

@@ -178,3 +178,44 @@ def test_a_new_shift_after_a_held_decision_is_diagnosed_against_the_model_as_it_
             assert got_a == want, (name, seed, changes)
             x1 = res.metrics["rmse_x1_post"]
             assert (x1 < 0.08) == want, (name, seed, x1)
+
+
+@pytest.mark.slow
+def test_a_one_channel_sensor_decision_adapts_only_that_channels_gain(monkeypatch):
+    """tuning/sensor-channel2-050-x2-bound-100 (channel 2's gain 1 -> 0.5 at t = 300): while "C" wins
+    with the channel-2 family, C's first row holds at the event's and its second row only scales, so
+    the estimate stays on the true state. With every direction free (the rule switched off) the C block
+    drifts to where the linear model's mismatch with the plant puts it (C[0, 0] ~ 1.04-1.10) and the
+    estimate reads x1 at ~0.92-0.94 of the truth."""
+    import cfdash.core.controllers as controllers
+
+    sc = load_scenario_file(str(SUITE / "sensor-channel2-050-x2-bound-100.json")).with_steps(700)
+
+    def run(seed: int, check: bool) -> tuple[np.ndarray, list[float], int]:
+        xs: list[np.ndarray] = []
+        xh: list[np.ndarray] = []
+        loop = registry.make_loop(sc, "cf", "linear", seed, [lambda r: (xs.append(r.x), xh.append(r.x_hat))],
+                                  plan_in_record=False)
+        ctrl = loop.ctrl
+        sl = ctrl.prior.blocks["C"]
+        held = 0
+        while loop.t < 700:
+            loop.step()
+            bank = ctrl.bank
+            if check and bank.winner == "C" and bank.sensor_family.get("C") == "channel2":
+                C, C0 = ctrl.model.get_params()[sl].reshape(2, 2), bank.anchor[sl].reshape(2, 2)
+                np.testing.assert_allclose(C[0], C0[0], atol=1e-12)
+                g = float(C[1] @ C0[1] / (C0[1] @ C0[1]))
+                np.testing.assert_allclose(C[1], g * C0[1], atol=1e-9)
+                held += 1
+        x, h = np.array(xs)[400:], np.array(xh)[400:]
+        gains = [float(h[:, i] @ x[:, i] / (x[:, i] @ x[:, i])) for i in range(2)]
+        return ctrl.model.get_params()[sl].reshape(2, 2), gains, held
+
+    C, gains, held = run(0, True)
+    assert held > 300
+    assert abs(C[1, 1] - 0.5) < 0.05, C
+    assert abs(gains[0] - 1.0) < 0.02 and abs(gains[1] - 1.0) < 0.05, gains
+    monkeypatch.setattr(controllers, "ONE_CHANNEL", ())
+    C_free, gains_free, _ = run(0, False)
+    assert C_free[0, 0] > 1.04 and gains_free[0] < 0.95, (C_free, gains_free)
