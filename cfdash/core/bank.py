@@ -782,7 +782,7 @@ class HypothesisBank:
         return [(f, g) for f, (g, ev) in self._backoff.items()
                 if g is not None and ev >= self.cfg.backoff_evidence and 0.0 < g < 1.0]
 
-    def backoff_fractions(self, model: LatentModel) -> np.ndarray | None:
+    def backoff_fractions(self, model: LatentModel, sensor: np.ndarray | None = None) -> np.ndarray | None:
         """Per output row i, the fraction 1 - g / g_now,i of its bound to back off for the gains of
         `sensor_backoff`, where g_now,i is the diagonal of C_now C_event^-1 (what the model's sensor C_now has
         moved that row by since the event: the margin is gone once the model has taken the gain on); None when
@@ -793,7 +793,7 @@ class HypothesisBank:
         hg = self._hedge
         if not bo and not hg:
             return None
-        C_now = model.structural_sensor()                          # only when there is a gain to weigh
+        C_now = model.structural_sensor() if sensor is None else sensor   # only when there is a gain to weigh
 
         def moved(C_ref: np.ndarray) -> np.ndarray:                 # diag of C_now C_ref^-1
             return np.diag(np.linalg.solve(C_ref.T, C_now.T).T)

@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import math
 import time
+from collections import deque
 from dataclasses import dataclass, replace
 
 import numpy as np
@@ -48,6 +49,86 @@ from .tightening import TighteningConfig, plan_variances, tightening
 _dot = np.dot
 #: the sensor families whose C decision adapts only that channel's gain (`Controller._sensor_basis`)
 ONE_CHANNEL = ("channel1", "channel2")
+
+
+#: switch for `Controller._sensor_frame` (read when a controller is built)
+SENSOR_FRAME = True
+#: the pre-event samples the sensor frame is fitted on (`Controller._sensor_frame`)
+FRAME_SAMPLES = 200
+FRAME_GAP = 3            # samples left out before the bank opened (the change may precede the event)
+FRAME_BURN = 10          # the first samples' innovations are not scored (the filter's start)
+
+
+def _kf_nll(C: np.ndarray, A: np.ndarray, B: np.ndarray, Q: np.ndarray, R: np.ndarray, ys: np.ndarray,
+            us: np.ndarray) -> np.ndarray:
+    """Negative log-likelihood of ys under z' = A z + B u, y = C z for a stack of sensors C (m, 2, 2): one
+    Kalman filter per sensor, run side by side; us[k] is the input that led to ys[k]."""
+    m = len(C)
+    z = np.linalg.solve(C, np.broadcast_to(ys[0], (m, 2))[:, :, None])[:, :, 0]
+    P = np.broadcast_to(np.eye(2) * 1e-3, (m, 2, 2)).copy()
+    b = B[:, 0]
+    tot = np.zeros(m)
+    CT = np.swapaxes(C, 1, 2)
+    for k in range(1, len(ys)):
+        z = z @ A.T + b * us[k]
+        P = A @ P @ A.T + Q
+        PCt = P @ CT
+        S = C @ PCt + R
+        e = ys[k] - np.einsum("mij,mj->mi", C, z)
+        Si = np.linalg.inv(S)
+        if k >= FRAME_BURN:
+            tot += 0.5 * (np.einsum("mi,mij,mj->m", e, Si, e) + np.log(np.linalg.det(S)))
+        K = PCt @ Si
+        z = z + np.einsum("mij,mj->mi", K, e)
+        P = P - K @ C @ P
+    return tot
+
+
+def _ml_sensor(C0: np.ndarray, A: np.ndarray, B: np.ndarray, Q: np.ndarray, R: np.ndarray, ys: np.ndarray,
+               us: np.ndarray, iters: int = 8) -> np.ndarray:
+    """The 2 x 2 sensor C that maximises the model's likelihood of (ys, us) with A, B, Q, R held, from C0,
+    by Newton steps on a central-difference gradient and Hessian of its 4 entries (the 15 probe filters
+    of a step run in one batch; a step moves no entry by more than 0.2)."""
+    n = 4
+    D = np.eye(4).reshape(4, 2, 2)
+    th = np.zeros(n)
+    h = 1e-3
+
+    def sensors(ths: np.ndarray) -> np.ndarray:
+        return C0 + np.einsum("mn,nij->mij", ths, D)
+
+    for _ in range(iters):
+        probes = [th]
+        for i in range(n):
+            e = np.zeros(n); e[i] = h
+            probes += [th + e, th - e]
+        for i in range(n):
+            for j in range(i + 1, n):
+                e = np.zeros(n); e[i] = h; e[j] = h
+                probes.append(th + e)
+        f = _kf_nll(sensors(np.array(probes)), A, B, Q, R, ys, us)
+        f0, g, H = f[0], np.zeros(n), np.zeros((n, n))
+        for i in range(n):
+            fp, fm = f[1 + 2 * i], f[2 + 2 * i]
+            g[i] = (fp - fm) / (2 * h)
+            H[i, i] = (fp - 2 * f0 + fm) / (h * h)
+        q = 1 + 2 * n
+        for i in range(n):
+            for j in range(i + 1, n):
+                fij = f[q]; q += 1
+                fi, fj = f[1 + 2 * i], f[1 + 2 * j]
+                H[i, j] = H[j, i] = (fij - fi - fj + f0) / (h * h)
+        try:
+            step = -np.linalg.solve(H, g)
+        except np.linalg.LinAlgError:
+            break
+        if not np.all(np.isfinite(step)) or np.linalg.eigvalsh(H).min() <= 0:
+            break
+        step *= min(1.0, 0.2 / max(np.abs(step).max(), 1e-12))   # at most 0.2 a step in any entry
+        th = th + step
+        if np.abs(step).max() < 1e-4:
+            break
+    return sensors(th[None])[0]
 
 
 @dataclass(frozen=True)
@@ -231,6 +312,12 @@ class Controller:
             hyps = tuple(h for h in spec.hypotheses.hypotheses if all(b in have for b in HYPOTHESIS_BLOCKS[h]))
             self.bank = HypothesisBank(replace(spec.hypotheses, hypotheses=hyps))
         self._basis: tuple | None = None   # `_sensor_basis`: (anchor, family, blocks, basis) last built
+        # the sensor frame (`_sensor_frame`): the map T from the filter's coordinates to the physical state
+        self._frame: np.ndarray | None = None
+        self._frame_key: tuple | None = None
+        self._frame_dec: tuple | None = None
+        self._hist: deque | None = (deque(maxlen=FRAME_SAMPLES + FRAME_GAP + 800)
+                                    if SENSOR_FRAME and self.bank is not None and model.family == "linear" else None)
         self.y_prev: np.ndarray | None = None
         self.hypothesis = "none" if self.bank else None
         self.belief: Belief | None = None
@@ -360,6 +447,72 @@ class Controller:
         self._basis = (bank.anchor, fam, active, basis)
         return basis
 
+    def _decoder(self, zm: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The model's decoder, followed by the sensor frame T where one stands: x = T (D z + e)."""
+        dec = self.model.decoder(zm)
+        T = self._frame
+        if T is None:
+            return dec
+        c = self._frame_dec
+        if c is None or c[0] is not T or c[1] is not dec[0]:
+            D, e, Rx = dec
+            c = (T, D, (T @ D, T @ e, T @ Rx @ T.T))
+            self._frame_dec = c
+        return c[2]
+
+    def _sensor_frame(self, t: int) -> None:
+        """The sensor frame: where the bank decides C with the uniform or the general family from the
+        model's original sensor, the map T with x = T z that the MPC, the tightening, the back-off and the
+        reported estimate read from then on (until the controller reverts to its starting model).
+
+        A C block free in all its directions converges to the sensor that maximises the model's likelihood,
+        and that is not the true one even with no sensor change: the linear model's mismatch with the plant
+        (the tanh term) leaves C_bias = [[1.07, 0.08], [-0.11, 1.00]] as the likelihood's maximum over 280
+        pre-shift steps (14-20 nats above the true I). After a change y = D x the adapted C goes to about
+        D C_bias, z to C_bias^-1 x, and the loop tracks a scaled state (tuning/sensor-gain-075: the
+        estimate read x1 at 0.92-0.94 and x2 at 0.86-0.89 of the truth). (A, B, C) and (T A T^-1, T B,
+        C T^-1) predict y alike, so the filter and the gradient can stay where they are, and only the map
+        to the physical state changes: T = C_event^-1 C_bias, C_bias fitted once (`_ml_sensor`, ~25 ms)
+        on the `FRAME_SAMPLES` samples before the bank opened, with A and B of the model at the event.
+        Measured offline: on tuning/sensor-gain-075 the uniform gain's maximum after / before the change is
+        0.761 and 0.746 for a true 0.75 (after alone: 0.785-0.792); on tuning/sensor-rotation-15-late the
+        general C's C_post C_pre^-1 is within 0.03 of the true rotation (C_post alone: 0.12 off). Only once per run, from the original sensor (a
+        window after an earlier sensor adaptation would mix the two), and only for the linear model
+        (the deep model's decoder is its own). A one-channel family adapts that channel's gain alone
+        (`_sensor_basis`), whose likelihood maximum is unbiased (1.00-1.01 with no change): no frame."""
+        bank = self.bank
+        assert bank is not None and self.prior is not None and self._hist is not None
+        if self.reverting:
+            self._frame, self._frame_key = None, None
+            return
+        fam = bank.sensor_family.get("C")
+        if bank.winner != "C" or fam not in ("uniform", "full") or bank.anchor is None or not bank.opened_at:
+            return
+        if self._frame is not None:
+            return
+        key = (id(bank.anchor), fam)
+        if key == self._frame_key:
+            return
+        self._frame_key = key
+        ic = self.prior.blocks["C"]
+        if not np.array_equal(bank.anchor[ic], self.prior.theta0[ic]):
+            return           # the sensor had moved before this event: no window of the original sensor
+        t_open = bank.opened_at[-1]
+        rows = [h for h in self._hist if h[0] <= t_open - FRAME_GAP][-FRAME_SAMPLES:]
+        if len(rows) < FRAME_SAMPLES // 2:
+            return
+        m = self.model
+        th = bank.anchor
+        A = th[self.prior.blocks["A"]].reshape(2, 2)
+        B = th[self.prior.blocks["B"]].reshape(2, 1)
+        C_ev = th[self.prior.blocks["C"]].reshape(2, 2)
+        H = np.array(rows)
+        ys, us = H[:, 1:3], H[:, 3]
+        C_ml = _ml_sensor(C_ev, A, B, m.process_cov(np.zeros(2), 0.0), m.obs_cov(), ys, us)
+        T = np.linalg.solve(C_ev, C_ml)
+        if np.all(np.isfinite(T)) and np.abs(T - np.eye(2)).max() < 0.25:
+            self._frame = T
+
     def _sensor_backoff(self, beta: np.ndarray) -> np.ndarray:
         """The bound's margin for a sensor gain that the onset supports, or that the bank hedges, and the
         model has not (yet) taken on (`HypothesisBank.backoff_fractions`): where the estimate of x_i reads g / g_now times the true one,
@@ -369,7 +522,9 @@ class Controller:
         gain loss, which stands after the bank has closed (`HypothesisBank.hedge`). Measured in
         docs/reorganisation.md ("The sensor back-off", "the hedge")."""
         assert self.bank is not None and self.spec.tighten is not None
-        frac = self.bank.backoff_fractions(self.model)
+        T = self._frame
+        frac = self.bank.backoff_fractions(self.model, None if T is None else
+                                           np.linalg.solve(T.T, self.model.structural_sensor().T).T)
         if frac is None:
             return beta
         return np.minimum(beta + frac * self.x_max, self.spec.tighten.cap * self.x_max)
@@ -386,7 +541,7 @@ class Controller:
         bk = self.backup
         zs, us = bk.linearisation_points(b.mean)
         trans = m.transitions_along(zs, us, 0)
-        decs = [m.decoder(b.mean)] * NB if m.constant_decoder else m.decoders_along(zs)
+        decs = [self._decoder(b.mean)] * NB if m.constant_decoder else m.decoders_along(zs)
         beta = np.zeros((NB, m.nx))
         if self.spec.tighten is not None:
             beta = tightening(self.spec.tighten, self.x_max, plan_variances(m, b.cov, trans, decs, zs, us),
@@ -403,6 +558,8 @@ class Controller:
         """y: observation y[t]; ref: (N, nx) physical references for x[t+1..t+N]."""
         t0 = time.perf_counter()
         m = self.model
+        if self._hist is not None:
+            self._hist.append((t, float(y[0]), float(y[1]), self.u_prev))
         pred = self._prior(t)
         innov = y - pred.o_mean
         s = self.monitor.observe(innov, pred.o_cov)
@@ -428,14 +585,16 @@ class Controller:
         self.belief = update(m, pred, y, gain)
         self.y_prev = y
         b = self.belief
-        D0, e0, _ = m.decoder(b.mean)
+        if self._hist is not None:
+            self._sensor_frame(t)
+        D0, e0, _ = self._decoder(b.mean)
         x_hat = np.dot(D0, b.mean) + e0
         t3 = time.perf_counter()
         # linearise along the previous plan, propagate the covariance, tighten, solve
         zs, us = self.mpc.linearisation_points(b.mean)
         trans = m.transitions_along(zs, us, t)
         if m.constant_decoder:
-            decs = [m.decoder(b.mean)] * self.N
+            decs = [self._decoder(b.mean)] * self.N
         else:
             z_nom = np.empty((self.N, m.nz))
             z = b.mean

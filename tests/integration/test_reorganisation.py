@@ -219,3 +219,48 @@ def test_a_one_channel_sensor_decision_adapts_only_that_channels_gain(monkeypatc
     monkeypatch.setattr(controllers, "ONE_CHANNEL", ())
     C_free, gains_free, _ = run(0, False)
     assert C_free[0, 0] > 1.04 and gains_free[0] < 0.95, (C_free, gains_free)
+
+
+@pytest.mark.slow
+def test_the_sensor_frame_puts_the_estimate_back_on_the_true_state_after_a_uniform_gain_loss(monkeypatch):
+    """tuning/sensor-gain-075 (C -> 0.75 C at t = 300): after the C decision the C block, free in every
+    direction, goes where the linear model's likelihood is highest, which is not the true sensor; the
+    frame fitted on the samples before the event maps the filter's state back (x = T z). The estimate's
+    gain against the true state over t = 400-700, seeds 1 and 2: 0.93-0.95 (x1) and 0.88-0.91 (x2)
+    without the frame, within 0.03 of 1 with it."""
+    import cfdash.core.controllers as controllers
+
+    sc = load_scenario_file(str(SUITE / "sensor-gain-075.json")).with_steps(700)
+
+    def run(seed: int) -> tuple[list[float], int | None, np.ndarray | None]:
+        xs: list[np.ndarray] = []
+        xh: list[np.ndarray] = []
+        loop = registry.make_loop(sc, "cf", "linear", seed, [lambda r: (xs.append(r.x), xh.append(r.x_hat))],
+                                  plan_in_record=False)
+        first = None
+        while loop.t < 700:
+            loop.step()
+            if first is None and loop.ctrl._frame is not None:
+                first = loop.t
+                assert loop.ctrl.hypothesis == "C"
+        x, h = np.array(xs)[400:], np.array(xh)[400:]
+        return [float(h[:, i] @ x[:, i] / (x[:, i] @ x[:, i])) for i in range(2)], first, loop.ctrl._frame
+
+    for seed in (1, 2):
+        gains, first, T = run(seed)
+        assert first is not None and 300 < first < 400 and T is not None
+        assert np.abs(T - np.eye(2)).max() < 0.25
+        assert all(abs(g - 1.0) < 0.03 for g in gains), (seed, gains)
+    monkeypatch.setattr(controllers, "SENSOR_FRAME", False)
+    for seed in (1, 2):
+        gains, first, _ = run(seed)
+        assert first is None
+        assert gains[0] < 0.96 and gains[1] < 0.93, (seed, gains)
+
+
+def test_no_sensor_frame_without_a_sensor_decision():
+    """On the unshifted plant (and before any C decision) the map to the physical state stays the model's."""
+    sc = load_scenario_file(str(SUITE / "no-shift-square.json")).with_steps(500)
+    loop = registry.make_loop(sc, "cf", "linear", 0, [], plan_in_record=False)
+    loop.run(500)
+    assert loop.ctrl._frame is None
