@@ -461,9 +461,10 @@ class Controller:
         return c[2]
 
     def _sensor_frame(self, t: int) -> None:
-        """The sensor frame: where the bank decides C with the uniform or the general family from the
-        model's original sensor, the map T with x = T z that the MPC, the tightening, the back-off and the
-        reported estimate read from then on (until the controller reverts to its starting model).
+        """The sensor frame: where the C block adapts free in every direction after a sensor decision from
+        the model's original sensor (C with the uniform or the general family; B+C once the bank has closed),
+        the map T with x = T z that the MPC, the tightening, the back-off and the reported estimate read from
+        then on (until the controller reverts to its starting model).
 
         A C block free in all its directions converges to the sensor that maximises the model's likelihood,
         and that is not the true one even with no sensor change: the linear model's mismatch with the plant
@@ -479,18 +480,21 @@ class Controller:
         general C's C_post C_pre^-1 is within 0.03 of the true rotation (C_post alone: 0.12 off). Only once per run, from the original sensor (a
         window after an earlier sensor adaptation would mix the two), and only for the linear model
         (the deep model's decoder is its own). A one-channel family adapts that channel's gain alone
-        (`_sensor_basis`), whose likelihood maximum is unbiased (1.00-1.01 with no change): no frame."""
+        (`_sensor_basis`), whose likelihood maximum is unbiased (1.00-1.01 with no change): no frame, nor
+        for B+C while the bank is open. B+C after the close (tuning part, linear seeds 0-9):
+        `sensor-channel2-050-x2-bound-100` 22 -> 7 violations (seeds that re-decided the channel-2 loss as
+        B+C and drifted once C was free), `combined-bc-constant` harm 1.17 -> 1.16, the rest identical."""
         bank = self.bank
         assert bank is not None and self.prior is not None and self._hist is not None
         if self.reverting:
             self._frame, self._frame_key = None, None
             return
-        fam = bank.sensor_family.get("C")
-        if bank.winner != "C" or fam not in ("uniform", "full") or bank.anchor is None or not bank.opened_at:
+        if self._frame is not None or bank.anchor is None or not bank.opened_at:
             return
-        if self._frame is not None:
-            return
-        key = (id(bank.anchor), fam)
+        w = bank.winner
+        if not ((w == "C" and bank.sensor_family.get("C") in ("uniform", "full")) or (w == "B+C" and not bank.open)):
+            return           # the C block is not free in every direction (`_sensor_basis`)
+        key = (id(bank.anchor), w, bank.sensor_family.get(w))
         if key == self._frame_key:
             return
         self._frame_key = key

@@ -264,3 +264,29 @@ def test_no_sensor_frame_without_a_sensor_decision():
     loop = registry.make_loop(sc, "cf", "linear", 0, [], plan_in_record=False)
     loop.run(500)
     assert loop.ctrl._frame is None
+
+
+@pytest.mark.slow
+def test_the_sensor_frame_follows_b_plus_c_once_its_sensor_is_free(monkeypatch):
+    """tuning/sensor-channel2-050-x2-bound-100 seed 7 (channel 2's gain 0.5 at t = 300, |x2| <= 1): the
+    bank decides C (channel 2) and later B+C; once the bank closes, B+C's C block is free in every
+    direction, and without a frame it drifts to where the model's likelihood is highest and x2 leaves its
+    bound late in the run (15 violations). With the frame, fitted when the bank closes, none."""
+    import cfdash.core.controllers as controllers
+
+    sc = load_scenario_file(str(SUITE / "sensor-channel2-050-x2-bound-100.json"))
+
+    def run() -> tuple[int, tuple[str, bool] | None]:
+        loop = registry.make_loop(sc, "cf", "linear", 7, [], plan_in_record=False)
+        at = None
+        while loop.t < sc.steps:
+            loop.step()
+            if at is None and loop.ctrl._frame is not None:
+                at = (loop.ctrl.bank.winner, loop.ctrl.bank.open)
+        return int(loop.metrics.compute()["violations"]), at
+
+    viol, at = run()
+    assert at == ("B+C", False) and viol == 0, (viol, at)
+    monkeypatch.setattr(controllers, "SENSOR_FRAME", False)
+    viol_free, at_free = run()
+    assert at_free is None and viol_free >= 10, viol_free
