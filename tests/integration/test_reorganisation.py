@@ -32,6 +32,16 @@ def _variant(names: list[str], name: str, **changes) -> str:
     return name
 
 
+def _within_family(C: np.ndarray, C0: np.ndarray, rows: list[int]) -> list[float]:
+    """C's rows outside `rows` hold at C0's, the rows in it are C0's scaled; returns their gains."""
+    for i in range(2):
+        if i not in rows:
+            np.testing.assert_allclose(C[i], C0[i], atol=1e-12)     # an unscaled row holds
+    g = [float(C[i] @ C0[i] / (C0[i] @ C0[i])) for i in rows]
+    np.testing.assert_allclose(C[rows], np.array(g)[:, None] * C0[rows], atol=1e-9)
+    return g
+
+
 @pytest.mark.slow
 def test_lockup_recovery_plan_cuts_the_violations_of_a_reversed_dynamics_shift(variants):
     """A2 -> A1 with |x2| <= 0.4: the wrong model drives x2 out of the box and u to its bound; the
@@ -139,14 +149,8 @@ def test_b_plus_c_adapts_the_sensor_only_within_its_one_number_family():
         bank = ctrl.bank
         fam = bank.sensor_family.get("B+C")
         if bank.winner == "B+C" and bank.open and fam in ("uniform", "channel1", "channel2"):
-            C = ctrl.model.get_params()[sl].reshape(2, 2)
-            C0 = bank.anchor[sl].reshape(2, 2)
             rows = [0, 1] if fam == "uniform" else [int(fam[-1]) - 1]
-            for i in range(2):
-                if i not in rows:
-                    np.testing.assert_allclose(C[i], C0[i], atol=1e-12)     # an unscaled row holds
-            g = [float(C[i] @ C0[i] / (C0[i] @ C0[i])) for i in rows]
-            np.testing.assert_allclose(C[rows], np.array(g)[:, None] * C0[rows], atol=1e-9)
+            g = _within_family(ctrl.model.get_params()[sl].reshape(2, 2), bank.anchor[sl].reshape(2, 2), rows)
             if fam == "uniform":
                 assert abs(g[0] - g[1]) < 1e-9
             checked += 1
@@ -203,10 +207,7 @@ def test_a_one_channel_sensor_decision_adapts_only_that_channels_gain(monkeypatc
             loop.step()
             bank = ctrl.bank
             if check and bank.winner == "C" and bank.sensor_family.get("C") == "channel2":
-                C, C0 = ctrl.model.get_params()[sl].reshape(2, 2), bank.anchor[sl].reshape(2, 2)
-                np.testing.assert_allclose(C[0], C0[0], atol=1e-12)
-                g = float(C[1] @ C0[1] / (C0[1] @ C0[1]))
-                np.testing.assert_allclose(C[1], g * C0[1], atol=1e-9)
+                _within_family(ctrl.model.get_params()[sl].reshape(2, 2), bank.anchor[sl].reshape(2, 2), [1])
                 held += 1
         x, h = np.array(xs)[400:], np.array(xh)[400:]
         gains = [float(h[:, i] @ x[:, i] / (x[:, i] @ x[:, i])) for i in range(2)]
