@@ -89,41 +89,30 @@ def _ml_sensor(C0: np.ndarray, A: np.ndarray, B: np.ndarray, Q: np.ndarray, R: n
     """The 2 x 2 sensor C that maximises the model's likelihood of (ys, us) with A, B, Q, R held, from C0,
     by Newton steps on a central-difference gradient and Hessian of its 4 entries (the 15 probe filters
     of a step run in one batch; a step moves no entry by more than 0.2)."""
-    n = 4
-    D = np.eye(4).reshape(4, 2, 2)
+    n, h = 4, 1e-3
+    D = np.eye(n).reshape(n, 2, 2)
+    E = np.eye(n) * h
+    pairs = [(i, j) for i in range(n) for j in range(i + 1, n)]
     th = np.zeros(n)
-    h = 1e-3
 
     def sensors(ths: np.ndarray) -> np.ndarray:
         return C0 + np.einsum("mn,nij->mij", ths, D)
 
     for _ in range(iters):
-        probes = [th]
-        for i in range(n):
-            e = np.zeros(n); e[i] = h
-            probes += [th + e, th - e]
-        for i in range(n):
-            for j in range(i + 1, n):
-                e = np.zeros(n); e[i] = h; e[j] = h
-                probes.append(th + e)
-        f = _kf_nll(sensors(np.array(probes)), A, B, Q, R, ys, us)
-        f0, g, H = f[0], np.zeros(n), np.zeros((n, n))
-        for i in range(n):
-            fp, fm = f[1 + 2 * i], f[2 + 2 * i]
-            g[i] = (fp - fm) / (2 * h)
-            H[i, i] = (fp - 2 * f0 + fm) / (h * h)
-        q = 1 + 2 * n
-        for i in range(n):
-            for j in range(i + 1, n):
-                fij = f[q]; q += 1
-                fi, fj = f[1 + 2 * i], f[1 + 2 * j]
-                H[i, j] = H[j, i] = (fij - fi - fj + f0) / (h * h)
+        # th; th + h e_i; th - h e_i; th + h (e_i + e_j) for i < j
+        probes = np.vstack([th, th + E, th - E] + [th + E[i] + E[j] for i, j in pairs])
+        f = _kf_nll(sensors(probes), A, B, Q, R, ys, us)
+        f0, fp, fm, fx = f[0], f[1:n + 1], f[n + 1:2 * n + 1], f[2 * n + 1:]
+        g = (fp - fm) / (2 * h)
+        H = np.diag((fp - 2 * f0 + fm) / (h * h))
+        for k, (i, j) in enumerate(pairs):
+            H[i, j] = H[j, i] = (fx[k] - fp[i] - fp[j] + f0) / (h * h)
         try:
             step = -np.linalg.solve(H, g)
         except np.linalg.LinAlgError:
             break
         if not np.all(np.isfinite(step)) or np.linalg.eigvalsh(H).min() <= 0:
-            break
+            break                                                   # not at a bowl: keep what there is
         step *= min(1.0, 0.2 / max(np.abs(step).max(), 1e-12))   # at most 0.2 a step in any entry
         th = th + step
         if np.abs(step).max() < 1e-4:
@@ -316,6 +305,7 @@ class Controller:
         self._frame: np.ndarray | None = None
         self._frame_key: tuple | None = None
         self._frame_dec: tuple | None = None
+        # (t, y1, y2, u[t-1]) of the latest steps: the window before an opening, up to 800 steps past it
         self._hist: deque | None = (deque(maxlen=FRAME_SAMPLES + FRAME_GAP + 800)
                                     if SENSOR_FRAME and self.bank is not None and model.family == "linear" else None)
         self.y_prev: np.ndarray | None = None
@@ -477,9 +467,10 @@ class Controller:
         on the `FRAME_SAMPLES` samples before the bank opened, with A and B of the model at the event.
         Measured offline: on tuning/sensor-gain-075 the uniform gain's maximum after / before the change is
         0.761 and 0.746 for a true 0.75 (after alone: 0.785-0.792); on tuning/sensor-rotation-15-late the
-        general C's C_post C_pre^-1 is within 0.03 of the true rotation (C_post alone: 0.12 off). Only once per run, from the original sensor (a
-        window after an earlier sensor adaptation would mix the two), and only for the linear model
-        (the deep model's decoder is its own). A one-channel family adapts that channel's gain alone
+        general C's C_post C_pre^-1 is within 0.03 of the true rotation (C_post alone: 0.12 off). Only once
+        per run, from the original sensor (a window after an earlier sensor adaptation would mix the two),
+        and only for the linear model (the deep model's decoder is its own; its estimate's bias after a C
+        decision is smaller, 0.97-1.00 on tuning/sensor-gain-075). A one-channel family adapts that channel's gain alone
         (`_sensor_basis`), whose likelihood maximum is unbiased (1.00-1.01 with no change): no frame, nor
         for B+C while the bank is open. B+C after the close (tuning part, linear seeds 0-9):
         `sensor-channel2-050-x2-bound-100` 22 -> 7 violations (seeds that re-decided the channel-2 loss as
