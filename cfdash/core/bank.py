@@ -142,6 +142,7 @@ class HypothesisConfig:
     backoff_evidence: float = 3.0  # nats the onset must add to a sensor gain (`sensor_backoff`; 0: off)
     restart_held: bool = True     # a new event after a decision has held restarts the window (`holding`) ...
     shelf_steps: int = 40         # ... on trial: the old window comes back if no switch came in this many steps
+    fresh_calm: int = 10          # a new event after this many calm steps restarts an undecided window on trial (0: off)
     hedge_nats: float = 3.0       # a one-channel gain loss this close to the best explanation is hedged (`hedge`; <0: off)
     # the sub-families of the sensor hypothesis: a general C, a uniform gain, one channel's gain
     sensor_families: tuple[str, ...] = ("full", "uniform", "channel1", "channel2")
@@ -151,6 +152,8 @@ class HypothesisConfig:
         if unknown or "none" not in self.hypotheses:
             raise ValueError(f"hypotheses must include 'none' and come from {list(HYPOTHESIS_BLOCKS)}, "
                              f"got {list(self.hypotheses)}")
+        if self.fresh_calm < 0:
+            raise ValueError(f"fresh_calm must be >= 0, got {self.fresh_calm}")
         if self.margin < 0 or self.separation < 0 or self.c_prior < 0 or self.sensor_onset < 0:
             raise ValueError(f"margin, separation, c_prior and sensor_onset must be >= 0, got {self.margin}, "
                              f"{self.separation}, {self.c_prior}, {self.sensor_onset}")

@@ -285,6 +285,7 @@ class Controller:
         self.adapt_state = AdaptState()
         self.t_event = -10**9      # the last surprise event or structural decision (one owner: here)
         self.s_bar_prev = 0.0
+        self._calm = 0             # consecutive steps with the smoothed surprise at or under the event threshold
         self.nis = 1.0
         # do no harm: the model the controller started from, filtered alongside (fixed), and the
         # smoothed log-likelihood ratio of the current model against it
@@ -348,6 +349,8 @@ class Controller:
         assert self.adapt_cfg is not None
         s_prev = max(self.s_bar_prev, 1.0)
         self.s_bar_prev = s.smoothed
+        calm = self._calm
+        self._calm = calm + 1 if s.smoothed <= self.adapt_cfg.event_threshold else 0
         if s.smoothed > self.adapt_cfg.event_threshold:
             self.t_event = t - 1
         bank = self.bank
@@ -363,11 +366,13 @@ class Controller:
             # opened the bank), so samples from before it do not mix into the fits, and on the first
             # event after a decision has held (`HypothesisBank.holding`): a new shift is diagnosed
             # against the model as it stands then, not in a window that mixes in the samples the
-            # decision was made on (docs/reorganisation.md, "A new event after a decision")
+            # decision was made on (docs/reorganisation.md, "A new event after a decision"); and on
+            # trial too on a fresh event in a window that has decided nothing (`_fresh_event`)
             held = bank.holding
-            if not bank.open or held or (s.centred > bank.cfg.restart_surprise and s.centred > 5.0 * s_prev
-                                         and t - bank.opened_at[-1] > bank.cfg.early_steps):
-                bank.start(self.model, self.y_prev, t, trial=held)
+            fresh = self._fresh_event(t, calm)
+            if not bank.open or held or fresh or (s.centred > bank.cfg.restart_surprise and s.centred > 5.0 * s_prev
+                                                  and t - bank.opened_at[-1] > bank.cfg.early_steps):
+                bank.start(self.model, self.y_prev, t, trial=held or fresh)
         before = self.hypothesis
         self.hypothesis = bank.observe(y, self.u_prev, t, self.t_event,
                                       s.smoothed > self.adapt_cfg.event_threshold)
@@ -382,6 +387,24 @@ class Controller:
                 goal = anchor.copy()
                 goal[ia] += dA.ravel()
         return bank.active(), anchor, goal
+
+    def _fresh_event(self, t: int, calm: int) -> bool:
+        """A new event in an open window that has decided nothing: the smoothed surprise crosses the event
+        threshold after `fresh_calm` calm steps, more than `early_steps` after the opening, and the window
+        backs no bound off (no sensor back-off, no hedge). A chance event shortly before a change otherwise
+        anchors the window and its onset term where nothing happened, and the change's own jump is never
+        scored as an onset: a uniform sensor loss to 0.7 five steps after such an event stayed `none` for
+        450 steps, the loop tracking y = 0.7 x past an x1 bound (tuning/sensor-gain-070-at-315-x1-bound-112
+        seed 1, 118 violations; 1 with this rule, C decided at t = 325). The restart is on trial, so the old
+        window comes back after `shelf_steps` steps unless the new one switches; without the trial or the
+        back-off condition, restarts discarded evidence that was working (tuning/sensor-gain-080-x1-bound-105
+        22 -> 128-293 violations); with both, 22 -> 28 (docs/reorganisation.md, "ninth session")."""
+        bank = self.bank
+        assert bank is not None
+        n = bank.cfg.fresh_calm
+        return bool(n and bank.open and bank.winner == "none" and calm >= n and bank.opened_at
+                    and t - bank.opened_at[-1] > bank.cfg.early_steps
+                    and not bank.sensor_backoff() and not bank.hedge())
 
     def _sensor_basis(self, active: tuple[str, ...] | None) -> np.ndarray | None:
         """Where the bank has put a sensor change in a one-number family, the C block adapts within that

@@ -79,9 +79,12 @@ def test_the_sensor_backoff_keeps_a_sensor_gain_loss_off_the_bound(variants):
     With the back-off the onset's gain (0.797-0.804) holds x1_hat under 0.8 x_max meanwhile."""
     sc = load_scenario_file(str(SUITE / "sensor-gain-080-x1-bound-105.json"))
     base = registry.get_controller("cf")
-    off = _variant(variants, "cf-no-backoff", hypotheses=replace(base.hypotheses, backoff_evidence=0.0))
+    # the fresh-event restart (which reads the back-off) off in both, so that only the back-off differs
+    hyp = replace(base.hypotheses, fresh_calm=0)
+    cf = _variant(variants, "cf-backoff", hypotheses=hyp)
+    off = _variant(variants, "cf-no-backoff", hypotheses=replace(hyp, backoff_evidence=0.0))
     seeds = (0, 1)
-    on = [registry.run_closed_loop(sc, "cf", seed=s).metrics for s in seeds]
+    on = [registry.run_closed_loop(sc, cf, seed=s).metrics for s in seeds]
     no = [registry.run_closed_loop(sc, off, seed=s).metrics for s in seeds]
     v_on, v_off = sum(m["violations"] for m in on), sum(m["violations"] for m in no)
     assert v_off > 40 and v_on < 0.2 * v_off, (v_on, v_off)
@@ -291,3 +294,34 @@ def test_the_sensor_frame_follows_b_plus_c_once_its_sensor_is_free(monkeypatch):
     monkeypatch.setattr(controllers, "SENSOR_FRAME", False)
     viol_free, at_free = run()
     assert at_free is None and viol_free >= 10, viol_free
+
+
+@pytest.mark.slow
+def test_a_fresh_event_in_an_undecided_window_restarts_it_on_trial(variants):
+    """tuning/sensor-gain-070-at-315-x1-bound-112 seed 1: a chance event at t ~ 300 had opened the bank
+    when the sensor lost 30 % of its gain at t = 315; the window, anchored where nothing happened, never
+    scored the change's jump as an onset and stayed at none while the loop tracked y = 0.7 x past the x1
+    bound. The fresh event restarts the window on trial: C is decided at the reference peak."""
+    sc = load_scenario_file(str(SUITE / "sensor-gain-070-at-315-x1-bound-112.json")).with_steps(450)
+    base = registry.get_controller("cf")
+    off = _variant(variants, "cf-no-fresh", hypotheses=replace(base.hypotheses, fresh_calm=0))
+
+    def run(ctrl: str) -> tuple[int, list[tuple[int, str]], int]:
+        changes: list[tuple[int, str]] = []
+        last = ["none"]
+
+        def sink(r) -> None:
+            if r.hypothesis != last[0]:
+                changes.append((r.t, r.hypothesis))
+                last[0] = r.hypothesis
+
+        loop = registry.make_loop(sc, ctrl, "linear", 1, [sink], plan_in_record=False)
+        loop.run(450)
+        return int(loop.metrics.compute()["violations"]), changes, len(loop.ctrl.bank.opened_at)
+
+    viol, changes, opened = run("cf")
+    assert changes and changes[0][1] == "C" and 315 < changes[0][0] <= 330, changes
+    assert viol <= 5, viol
+    viol_off, changes_off, opened_off = run(off)
+    assert all(h != "C" for _, h in changes_off) and viol_off >= 20, (viol_off, changes_off)
+    assert opened > opened_off
