@@ -143,7 +143,6 @@ class HypothesisConfig:
     restart_held: bool = True     # a new event after a decision has held restarts the window (`holding`) ...
     shelf_steps: int = 40         # ... on trial: the old window comes back if no switch came in this many steps
     fresh_calm: int = 10          # a new event after this many calm steps restarts an undecided window on trial (0: off)
-    event_gain: float = 0.9       # a row gain read from the event's own sample under this backs its bound off until the first fit (0: off)
     hedge_nats: float = 3.0       # a one-channel gain loss this close to the best explanation is hedged (`hedge`; <0: off)
     # the sub-families of the sensor hypothesis: a general C, a uniform gain, one channel's gain
     sensor_families: tuple[str, ...] = ("full", "uniform", "channel1", "channel2")
@@ -155,8 +154,6 @@ class HypothesisConfig:
                              f"got {list(self.hypotheses)}")
         if self.fresh_calm < 0:
             raise ValueError(f"fresh_calm must be >= 0, got {self.fresh_calm}")
-        if not 0.0 <= self.event_gain <= 1.0:
-            raise ValueError(f"event_gain must be in [0, 1], got {self.event_gain}")
         if self.margin < 0 or self.separation < 0 or self.c_prior < 0 or self.sensor_onset < 0:
             raise ValueError(f"margin, separation, c_prior and sensor_onset must be >= 0, got {self.margin}, "
                              f"{self.separation}, {self.c_prior}, {self.sensor_onset}")
@@ -505,11 +502,6 @@ class HypothesisBank:
             return False
         self._M, self._slides = _slide_in(self._buf, self._M, self._slides, w, self.cfg.max_samples)
         return True
-
-    @property
-    def n_window(self) -> int:
-        """Samples in the window now."""
-        return len(self._buf)
 
     def window(self) -> WindowStats:
         """The sufficient statistics of the samples in the window now."""

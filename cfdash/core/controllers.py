@@ -286,8 +286,6 @@ class Controller:
         self.t_event = -10**9      # the last surprise event or structural decision (one owner: here)
         self.s_bar_prev = 0.0
         self._calm = 0             # consecutive steps with the smoothed surprise at or under the event threshold
-        self._o_prior: np.ndarray | None = None   # the prior predictive's output mean of this step
-        self._event_frac: np.ndarray | None = None   # `_event_backoff`: per row, the fraction to back off
         self.nis = 1.0
         # do no harm: the model the controller started from, filtered alongside (fixed), and the
         # smoothed log-likelihood ratio of the current model against it
@@ -375,7 +373,6 @@ class Controller:
             if not bank.open or held or fresh or (s.centred > bank.cfg.restart_surprise and s.centred > 5.0 * s_prev
                                                   and t - bank.opened_at[-1] > bank.cfg.early_steps):
                 bank.start(self.model, self.y_prev, t, trial=held or fresh)
-                self._event_frac = self._event_backoff(y)
         before = self.hypothesis
         self.hypothesis = bank.observe(y, self.u_prev, t, self.t_event,
                                       s.smoothed > self.adapt_cfg.event_threshold)
@@ -408,25 +405,6 @@ class Controller:
         return bool(n and bank.open and bank.winner == "none" and calm >= n and bank.opened_at
                     and t - bank.opened_at[-1] > bank.cfg.early_steps
                     and not bank.sensor_backoff() and not bank.hedge())
-
-    def _event_backoff(self, y: np.ndarray) -> np.ndarray | None:
-        """Per output row, 1 - g for the gain g = y_i / o_i that the event's own sample reads against the
-        prior prediction o, where |o_i| is over 0.3 x_max_i and g under `event_gain`; None if no row. It
-        backs those bounds off from the event until the bank's first fit (`early_steps` samples), which
-        then decides with the onset (`HypothesisBank.sensor_backoff`): a sensor gain loss a few steps
-        before a reference peak otherwise rode that peak past the bound while the first fit was still
-        gathering samples (tuning/sensor-gain-070-at-315-x1-bound-112: 10 violations, all at the peak of
-        t = 324-326, 0 with it). A chance event reads a gain near 1 or a row too small to read; one that
-        reads under 0.9 costs a few steps of margin."""
-        lim = self.bank.cfg.event_gain if self.bank is not None else 0.0
-        o = self._o_prior
-        if not lim or o is None:
-            return None
-        frac = np.zeros(len(y))
-        for i, (yi, oi, xm) in enumerate(zip(y.tolist(), o.tolist(), self._x_max_l)):
-            if abs(oi) > 0.3 * xm and 0.0 < yi / oi < lim:
-                frac[i] = 1.0 - yi / oi
-        return frac if frac.any() else None
 
     def _sensor_basis(self, active: tuple[str, ...] | None) -> np.ndarray | None:
         """Where the bank has put a sensor change in a one-number family, the C block adapts within that
@@ -559,16 +537,12 @@ class Controller:
         the box holds the true state while |x_hat_i| <= x_max_i - (1 - g / g_now) x_max_i. Whatever the
         bank's winner: before a decision the data cannot tell this sensor gain from an actuator gain, and
         after a C decision the C block moves at the rate limit. Also for the bank's hedge of a one-channel
-        gain loss, which stands after the bank has closed (`HypothesisBank.hedge`). And from an event to the
-        bank's first fit, for the gain the event's own sample reads (`_event_backoff`). Measured in
-        docs/reorganisation.md ("The sensor back-off", "the hedge", "ninth session")."""
+        gain loss, which stands after the bank has closed (`HypothesisBank.hedge`). Measured in
+        docs/reorganisation.md ("The sensor back-off", "the hedge")."""
         assert self.bank is not None and self.spec.tighten is not None
         T = self._frame
         frac = self.bank.backoff_fractions(self.model, None if T is None else
                                            np.linalg.solve(T.T, self.model.structural_sensor().T).T)
-        ev, bank = self._event_frac, self.bank
-        if ev is not None and bank.open and bank.winner == "none" and bank.n_window < bank.cfg.early_steps:
-            frac = ev if frac is None else np.maximum(frac, ev)
         if frac is None:
             return beta
         return np.minimum(beta + frac * self.x_max, self.spec.tighten.cap * self.x_max)
@@ -605,7 +579,6 @@ class Controller:
         if self._hist is not None:
             self._hist.append((t, float(y[0]), float(y[1]), self.u_prev))
         pred = self._prior(t)
-        self._o_prior = pred.o_mean
         innov = y - pred.o_mean
         s = self.monitor.observe(innov, pred.o_cov)
         # normalised innovation squared e^T S^-1 e / p, smoothed: 1 when the model's predictive is right

@@ -272,25 +272,28 @@ def test_no_sensor_frame_without_a_sensor_decision():
 
 @pytest.mark.slow
 def test_the_sensor_frame_follows_b_plus_c_once_its_sensor_is_free(monkeypatch):
-    """tuning/sensor-channel2-050-x2-bound-100 seed 8 (channel 2's gain 0.5 at t = 300): the bank decides
-    C (channel 2), later B+C, whose C block is restricted to the family while the bank is open and free in
-    every direction once it closes: that is when the frame is fitted (at 1ae449f this rule took the case
-    from 22 to 7 violations over seeds 0-9, docs/reorganisation.md). Not before, and not without the frame."""
+    """tuning/sensor-channel2-050-x2-bound-100 seed 7 (channel 2's gain 0.5 at t = 300, |x2| <= 1): the
+    bank decides C (channel 2) and later B+C; once the bank closes, B+C's C block is free in every
+    direction, and without a frame it drifts to where the model's likelihood is highest and x2 leaves its
+    bound late in the run (15 violations). With the frame, fitted when the bank closes, none."""
     import cfdash.core.controllers as controllers
 
     sc = load_scenario_file(str(SUITE / "sensor-channel2-050-x2-bound-100.json"))
 
-    def run() -> tuple[str, bool] | None:
-        loop = registry.make_loop(sc, "cf", "linear", 8, [], plan_in_record=False)
+    def run() -> tuple[int, tuple[str, bool] | None]:
+        loop = registry.make_loop(sc, "cf", "linear", 7, [], plan_in_record=False)
+        at = None
         while loop.t < sc.steps:
             loop.step()
-            if loop.ctrl._frame is not None:
-                return loop.ctrl.bank.winner, loop.ctrl.bank.open
-        return None
+            if at is None and loop.ctrl._frame is not None:
+                at = (loop.ctrl.bank.winner, loop.ctrl.bank.open)
+        return int(loop.metrics.compute()["violations"]), at
 
-    assert run() == ("B+C", False)
+    viol, at = run()
+    assert at == ("B+C", False) and viol == 0, (viol, at)
     monkeypatch.setattr(controllers, "SENSOR_FRAME", False)
-    assert run() is None
+    viol_free, at_free = run()
+    assert at_free is None and viol_free >= 10, viol_free
 
 
 @pytest.mark.slow
@@ -322,36 +325,3 @@ def test_a_fresh_event_in_an_undecided_window_restarts_it_on_trial(variants):
     viol_off, changes_off, opened_off = run(off)
     assert all(h != "C" for _, h in changes_off) and viol_off >= 20, (viol_off, changes_off)
     assert opened > opened_off
-
-
-@pytest.mark.slow
-def test_the_event_backoff_holds_a_sensor_loss_before_a_peak_off_the_bound(variants):
-    """tuning/sensor-gain-070-at-315-x1-bound-112 seed 0 (C -> 0.7 C ten steps before a reference peak,
-    |x1| <= 1.12): the bank's first fit comes at the peak, too late for it; the gain the event's own
-    sample reads (~0.7) backs the x1 bound off from the event on."""
-    sc = load_scenario_file(str(SUITE / "sensor-gain-070-at-315-x1-bound-112.json")).with_steps(360)
-    base = registry.get_controller("cf")
-    off = _variant(variants, "cf-no-event-backoff", hypotheses=replace(base.hypotheses, event_gain=0.0))
-    loop = registry.make_loop(sc, "cf", "linear", 0, [], plan_in_record=False)
-    read = None
-    while loop.t < 360:
-        loop.step()
-        if read is None and loop.ctrl._event_frac is not None:
-            read = loop.ctrl._event_frac.copy()
-    assert read is not None and 0.2 < read[0] < 0.4, read
-    assert int(loop.metrics.compute()["violations"]) == 0
-    assert int(registry.run_closed_loop(sc, off, seed=0).metrics["violations"]) >= 2
-
-
-def test_no_event_backoff_where_the_event_reads_no_gain_loss():
-    """An event whose own sample agrees with the prediction in gain (a jump across it, or a row near zero)
-    backs nothing off."""
-    from cfdash.core.controllers import Controller
-
-    sc = load_scenario_file(str(SUITE / "sensor-gain-070-at-315-x1-bound-112.json"))   # |x1| <= 1.12
-    loop = registry.make_loop(sc, "cf", "linear", 0, [], plan_in_record=False)
-    ctrl: Controller = loop.ctrl
-    ctrl._o_prior = np.array([0.8, 0.05])
-    assert ctrl._event_backoff(np.array([0.79, 0.0])) is None          # gain 0.99; row 2 too small to read
-    frac = ctrl._event_backoff(np.array([0.6, 0.0]))
-    assert frac is not None and abs(frac[0] - 0.25) < 1e-12 and frac[1] == 0.0
