@@ -142,7 +142,8 @@ class HypothesisConfig:
     backoff_evidence: float = 3.0  # nats the onset must add to a sensor gain (`sensor_backoff`; 0: off)
     restart_held: bool = True     # a new event after a decision has held restarts the window (`holding`) ...
     shelf_steps: int = 40         # ... on trial: the old window comes back if no switch came in this many steps
-    fresh_calm: int = 10          # a new event after this many calm steps restarts an undecided window on trial (0: off)
+    fresh_calm: int = 10          # a new event after this many calm steps restarts an undecided window on
+    #                               trial (`Controller._fresh_event`; 0: off)
     hedge_nats: float = 3.0       # a one-channel gain loss this close to the best explanation is hedged (`hedge`; <0: off)
     # the sub-families of the sensor hypothesis: a general C, a uniform gain, one channel's gain
     sensor_families: tuple[str, ...] = ("full", "uniform", "channel1", "channel2")
@@ -785,10 +786,11 @@ class HypothesisBank:
         return [(f, g) for f, (g, ev) in self._backoff.items()
                 if g is not None and ev >= self.cfg.backoff_evidence and 0.0 < g < 1.0]
 
-    def backoff_fractions(self, model: LatentModel, sensor: np.ndarray | None = None) -> np.ndarray | None:
+    def backoff_fractions(self, model: LatentModel, frame: np.ndarray | None = None) -> np.ndarray | None:
         """Per output row i, the fraction 1 - g / g_now,i of its bound to back off for the gains of
         `sensor_backoff`, where g_now,i is the diagonal of C_now C_event^-1 (what the model's sensor C_now has
-        moved that row by since the event: the margin is gone once the model has taken the gain on); None when
+        moved that row by since the event: the margin is gone once the model has taken the gain on; with the
+        controller's sensor `frame` T, the sensor read is C_now T^-1); None when
         there is nothing to back off for. Only the diagonal: the full map C_now^-1 D C_event also moves the
         cross terms, and weighed by the other state's bound (3 on x1 in the x2-bound cases) they closed the x2
         band (tuning/sensor-channel2-050-x2-bound-100: harm 1.20 -> 18.9, the loop locked up)."""
@@ -796,7 +798,9 @@ class HypothesisBank:
         hg = self._hedge
         if not bo and not hg:
             return None
-        C_now = model.structural_sensor() if sensor is None else sensor   # only when there is a gain to weigh
+        C_now = model.structural_sensor()                          # only when there is a gain to weigh
+        if frame is not None:                                       # the sensor as seen through x = T z
+            C_now = np.linalg.solve(frame.T, C_now.T).T
 
         def moved(C_ref: np.ndarray) -> np.ndarray:                 # diag of C_now C_ref^-1
             return np.diag(np.linalg.solve(C_ref.T, C_now.T).T)

@@ -43,6 +43,7 @@ from .models.base import (
 )
 from .records import Timing
 from .scenario import Scenario
+from .sensor_frame import FRAME_GAP, FRAME_SAMPLES, ml_sensor
 from .surprise import SurpriseMonitor, SurpriseStats
 from .tightening import TighteningConfig, plan_variances, tightening
 
@@ -53,71 +54,6 @@ ONE_CHANNEL = ("channel1", "channel2")
 
 #: switch for `Controller._sensor_frame` (read when a controller is built)
 SENSOR_FRAME = True
-#: the pre-event samples the sensor frame is fitted on (`Controller._sensor_frame`)
-FRAME_SAMPLES = 200
-FRAME_GAP = 3            # samples left out before the bank opened (the change may precede the event)
-FRAME_BURN = 10          # the first samples' innovations are not scored (the filter's start)
-
-
-def _kf_nll(C: np.ndarray, A: np.ndarray, B: np.ndarray, Q: np.ndarray, R: np.ndarray, ys: np.ndarray,
-            us: np.ndarray) -> np.ndarray:
-    """Negative log-likelihood of ys under z' = A z + B u, y = C z for a stack of sensors C (m, 2, 2): one
-    Kalman filter per sensor, run side by side; us[k] is the input that led to ys[k]."""
-    m = len(C)
-    z = np.linalg.solve(C, np.broadcast_to(ys[0], (m, 2))[:, :, None])[:, :, 0]
-    P = np.broadcast_to(np.eye(2) * 1e-3, (m, 2, 2)).copy()
-    b = B[:, 0]
-    tot = np.zeros(m)
-    CT = np.swapaxes(C, 1, 2)
-    for k in range(1, len(ys)):
-        z = z @ A.T + b * us[k]
-        P = A @ P @ A.T + Q
-        PCt = P @ CT
-        S = C @ PCt + R
-        e = ys[k] - np.einsum("mij,mj->mi", C, z)
-        Si = np.linalg.inv(S)
-        if k >= FRAME_BURN:
-            tot += 0.5 * (np.einsum("mi,mij,mj->m", e, Si, e) + np.log(np.linalg.det(S)))
-        K = PCt @ Si
-        z = z + np.einsum("mij,mj->mi", K, e)
-        P = P - K @ C @ P
-    return tot
-
-
-def _ml_sensor(C0: np.ndarray, A: np.ndarray, B: np.ndarray, Q: np.ndarray, R: np.ndarray, ys: np.ndarray,
-               us: np.ndarray, iters: int = 8) -> np.ndarray:
-    """The 2 x 2 sensor C that maximises the model's likelihood of (ys, us) with A, B, Q, R held, from C0,
-    by Newton steps on a central-difference gradient and Hessian of its 4 entries (the 15 probe filters
-    of a step run in one batch; a step moves no entry by more than 0.2)."""
-    n, h = 4, 1e-3
-    D = np.eye(n).reshape(n, 2, 2)
-    E = np.eye(n) * h
-    pairs = [(i, j) for i in range(n) for j in range(i + 1, n)]
-    th = np.zeros(n)
-
-    def sensors(ths: np.ndarray) -> np.ndarray:
-        return C0 + np.einsum("mn,nij->mij", ths, D)
-
-    for _ in range(iters):
-        # th; th + h e_i; th - h e_i; th + h (e_i + e_j) for i < j
-        probes = np.vstack([th, th + E, th - E] + [th + E[i] + E[j] for i, j in pairs])
-        f = _kf_nll(sensors(probes), A, B, Q, R, ys, us)
-        f0, fp, fm, fx = f[0], f[1:n + 1], f[n + 1:2 * n + 1], f[2 * n + 1:]
-        g = (fp - fm) / (2 * h)
-        H = np.diag((fp - 2 * f0 + fm) / (h * h))
-        for k, (i, j) in enumerate(pairs):
-            H[i, j] = H[j, i] = (fx[k] - fp[i] - fp[j] + f0) / (h * h)
-        try:
-            step = -np.linalg.solve(H, g)
-        except np.linalg.LinAlgError:
-            break
-        if not np.all(np.isfinite(step)) or np.linalg.eigvalsh(H).min() <= 0:
-            break                                                   # not at a bowl: keep what there is
-        step *= min(1.0, 0.2 / max(np.abs(step).max(), 1e-12))   # at most 0.2 a step in any entry
-        th = th + step
-        if np.abs(step).max() < 1e-4:
-            break
-    return sensors(th[None])[0]
 
 
 @dataclass(frozen=True)
@@ -434,7 +370,7 @@ class Controller:
             return None
         if bank.winner == "B+C" and bank.open:
             fam = bank.sensor_family.get("B+C")
-        elif bank.winner == "C" and active == ("C",):
+        elif bank.winner == "C":
             fam = bank.sensor_family.get("C")
             if fam not in ONE_CHANNEL:
                 return None
@@ -486,8 +422,9 @@ class Controller:
         D C_bias, z to C_bias^-1 x, and the loop tracks a scaled state (tuning/sensor-gain-075: the
         estimate read x1 at 0.92-0.94 and x2 at 0.86-0.89 of the truth). (A, B, C) and (T A T^-1, T B,
         C T^-1) predict y alike, so the filter and the gradient can stay where they are, and only the map
-        to the physical state changes: T = C_event^-1 C_bias, C_bias fitted once (`_ml_sensor`, ~25 ms)
-        on the `FRAME_SAMPLES` samples before the bank opened, with A and B of the model at the event.
+        to the physical state changes: T = C_event^-1 C_bias, C_bias fitted once
+        (`sensor_frame.ml_sensor`, ~25 ms) on the `FRAME_SAMPLES` samples before the bank opened, with A
+        and B of the model at the event.
         Measured offline: on tuning/sensor-gain-075 the uniform gain's maximum after / before the change is
         0.761 and 0.746 for a true 0.75 (after alone: 0.785-0.792); on tuning/sensor-rotation-15-late the
         general C's C_post C_pre^-1 is within 0.03 of the true rotation (C_post alone: 0.12 off). Only once
@@ -526,7 +463,7 @@ class Controller:
         C_ev = th[self.prior.blocks["C"]].reshape(2, 2)
         H = np.array(rows)
         ys, us = H[:, 1:3], H[:, 3]
-        C_ml = _ml_sensor(C_ev, A, B, m.process_cov(np.zeros(2), 0.0), m.obs_cov(), ys, us)
+        C_ml = ml_sensor(C_ev, A, B, m.process_cov(np.zeros(2), 0.0), m.obs_cov(), ys, us)
         T = np.linalg.solve(C_ev, C_ml)
         if np.all(np.isfinite(T)) and np.abs(T - np.eye(2)).max() < 0.25:
             self._frame = T
@@ -540,9 +477,7 @@ class Controller:
         gain loss, which stands after the bank has closed (`HypothesisBank.hedge`). Measured in
         docs/reorganisation.md ("The sensor back-off", "the hedge")."""
         assert self.bank is not None and self.spec.tighten is not None
-        T = self._frame
-        frac = self.bank.backoff_fractions(self.model, None if T is None else
-                                           np.linalg.solve(T.T, self.model.structural_sensor().T).T)
+        frac = self.bank.backoff_fractions(self.model, self._frame)
         if frac is None:
             return beta
         return np.minimum(beta + frac * self.x_max, self.spec.tighten.cap * self.x_max)

@@ -32,8 +32,17 @@ def _variant(names: list[str], name: str, **changes) -> str:
     return name
 
 
-def _within_family(C: np.ndarray, C0: np.ndarray, rows: list[int]) -> list[float]:
-    """C's rows outside `rows` hold at C0's, the rows in it are C0's scaled; returns their gains."""
+def _estimate_gains(xs: list[np.ndarray], xh: list[np.ndarray], t0: int) -> list[float]:
+    """Per state, the least-squares gain of the estimate on the true state over t >= t0."""
+    x, h = np.array(xs)[t0:], np.array(xh)[t0:]
+    return [float(h[:, i] @ x[:, i] / (x[:, i] @ x[:, i])) for i in range(2)]
+
+
+def _within_family(ctrl, rows: list[int]) -> list[float]:
+    """The C block's rows outside `rows` hold at the bank's anchor, the rows in it are the anchor's scaled;
+    returns their gains."""
+    sl = ctrl.prior.blocks["C"]
+    C, C0 = ctrl.model.get_params()[sl].reshape(2, 2), ctrl.bank.anchor[sl].reshape(2, 2)
     for i in range(2):
         if i not in rows:
             np.testing.assert_allclose(C[i], C0[i], atol=1e-12)     # an unscaled row holds
@@ -153,7 +162,7 @@ def test_b_plus_c_adapts_the_sensor_only_within_its_one_number_family():
         fam = bank.sensor_family.get("B+C")
         if bank.winner == "B+C" and bank.open and fam in ("uniform", "channel1", "channel2"):
             rows = [0, 1] if fam == "uniform" else [int(fam[-1]) - 1]
-            g = _within_family(ctrl.model.get_params()[sl].reshape(2, 2), bank.anchor[sl].reshape(2, 2), rows)
+            g = _within_family(ctrl, rows)
             if fam == "uniform":
                 assert abs(g[0] - g[1]) < 1e-9
             checked += 1
@@ -210,11 +219,9 @@ def test_a_one_channel_sensor_decision_adapts_only_that_channels_gain(monkeypatc
             loop.step()
             bank = ctrl.bank
             if check and bank.winner == "C" and bank.sensor_family.get("C") == "channel2":
-                _within_family(ctrl.model.get_params()[sl].reshape(2, 2), bank.anchor[sl].reshape(2, 2), [1])
+                _within_family(ctrl, [1])
                 held += 1
-        x, h = np.array(xs)[400:], np.array(xh)[400:]
-        gains = [float(h[:, i] @ x[:, i] / (x[:, i] @ x[:, i])) for i in range(2)]
-        return ctrl.model.get_params()[sl].reshape(2, 2), gains, held
+        return ctrl.model.get_params()[sl].reshape(2, 2), _estimate_gains(xs, xh, 400), held
 
     C, gains, held = run(0, True)
     assert held > 300
@@ -247,8 +254,7 @@ def test_the_sensor_frame_puts_the_estimate_back_on_the_true_state_after_a_unifo
             if first is None and loop.ctrl._frame is not None:
                 first = loop.t
                 assert loop.ctrl.hypothesis == "C"
-        x, h = np.array(xs)[400:], np.array(xh)[400:]
-        return [float(h[:, i] @ x[:, i] / (x[:, i] @ x[:, i])) for i in range(2)], first, loop.ctrl._frame
+        return _estimate_gains(xs, xh, 400), first, loop.ctrl._frame
 
     for seed in (1, 2):
         gains, first, T = run(seed)
